@@ -116,9 +116,8 @@ def test_user_env_by_module_and_class_trains_in_the_runtime(tmp_path: Path) -> N
 
 
 @pytest.mark.parametrize("env_id", ["tests.user_envs:MatchSign",
-                                    "tests.user_envs:make_match_sign",
                                     "tests.user_envs:MinionsUser/MatchSign-v0"])
-def test_user_env_by_class_entry_point_or_registered_id(env_id: str) -> None:
+def test_user_env_by_class_or_registered_id(env_id: str) -> None:
     space = describe(env_id)
     assert space.obs_shape == (1,) and space.discrete and space.action_dim == 2
 
@@ -126,9 +125,10 @@ def test_user_env_by_class_entry_point_or_registered_id(env_id: str) -> None:
 @pytest.mark.parametrize(("env_id", "naming"), [
     ("tests.user_envs:DictObservations", r"observation space Dict.*supported are a flat Box"),
     ("tests.user_envs:MultiBinaryActions", r"action space MultiBinary.*supported are Discrete"),
-    ("tests.user_envs:NOT_AN_ENV", r"is a int; name a gym.Env subclass"),
+    ("tests.user_envs:NOT_AN_ENV", r"is a int, not a gymnasium.Env subclass"),
+    ("tests.user_envs:make_match_sign", r"declared as an env factory.*minions.envs:NAME"),
     ("tests.user_envs:NoSuchThing", r"has no attribute 'NoSuchThing'"),
-    ("tests.no_such_module:Env", r"cannot be imported.*importable by the driver"),
+    ("tests.no_such_module:Env", r"cannot be imported.*installed packages"),
 ])
 def test_user_env_errors_name_the_problem(env_id: str, naming: str) -> None:
     with pytest.raises(WorkloadError, match=naming) as info:

@@ -1,7 +1,8 @@
 """Tiny user environments for tests/test_workloads.py, loaded by `module:attr`.
 
-Importable as `tests.user_envs` from the repository root, which is where the
-local backend's function runtimes start, so they load there too.
+Importable as `tests.user_envs` from the repository root (pytest's rootdir);
+function runtimes, which never import from their working directory, load it
+from the folder the driver found it in (MINIONS_ENV_PATH).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ class MatchSign(gym.Env[np.ndarray, np.int64]):
 
 
 def make_match_sign() -> gym.Env:
-    """An entry point: a function that returns the env."""
+    """A factory: refused as `module:function`, made when declared as an entry point."""
     return MatchSign()
 
 

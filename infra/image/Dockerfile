@@ -37,4 +37,5 @@ EXPOSE 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import os, socket; socket.create_connection(('127.0.0.1', int(os.environ.get('MINIONS_PORT', '50051'))), 2).close()"]
 
-ENTRYPOINT ["python", "-m", "minions.runtime"]
+# -P: the working directory is not put on sys.path (no module there is imported)
+ENTRYPOINT ["python", "-P", "-m", "minions.runtime"]

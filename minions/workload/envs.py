@@ -1,18 +1,32 @@
 """Environments by name, with the checks the policies need.
 
-`env_id` names an environment in one of three ways:
+An env id names something known to make an environment, in one of four
+forms; nothing else is imported or called:
 
-  - a gymnasium id: `CartPole-v1`, `Hopper-v5`, `ALE/SpaceInvaders-v5`,
+  - a registered gymnasium id: `CartPole-v1`, `Hopper-v5`, `ALE/SpaceInvaders-v5`,
     `SpaceInvadersNoFrameskip-v4` (Atari ids load ale-py on demand);
   - `package.module:Name-v0`: gymnasium's own form, which imports the module
     (so it can register its envs) and makes the registered id;
-  - `package.module:attr`, where attr is a gym.Env subclass or a function
-    returning an env (an entry point): made through gymnasium, so it gets
-    the same checks and wrappers as a registered env.
+  - `package.module:Class`, where Class is a gymnasium.Env subclass (checked
+    before anything is called);
+  - `minions.envs:NAME`: a factory declared as one, an entry point NAME in the
+    `minions.envs` group of an installed distribution
+    (`[project.entry-points."minions.envs"] NAME = "package.module:function"`).
 
-The module must be importable wherever the functions run (the local
-backend starts its runtime with the driver's working directory and
-environment; a container needs it installed in its image).
+A plain function named as `module:function` is refused: a callable named on
+the command line (`os:abort`, `signal:pause`) would run in the driver and in
+every function. Every env is made through gymnasium, so it gets the same
+checks and wrappers as a registered one.
+
+Where modules come from. The driver imports an env module from its
+installed packages or, when the module's top-level package is not
+installed, from the folder it runs in (only that package: the user chose
+to run there). A function imports only the env modules its driver's config
+names (MINIONS_ENV_MODULES, checked before any import), never from its
+working directory (the runtime runs with `python -P`); the driver passes
+the folders where it found them (MINIONS_ENV_PATH), searched for those
+top-level packages only. On the local backend that makes a user's module
+load in every function; a container needs it installed in its image.
 
 Atari games (anything whose entry point is ale-py's) get the standard
 preprocessing: no-op starts (up to 30), frame skip 4 with max-pooling,
@@ -22,8 +36,17 @@ preprocessing: no-op starts (up to 30), frame skip 4 with max-pooling,
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import inspect
+import os
+import sys
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
+from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import gymnasium as gym
@@ -34,6 +57,15 @@ from minions.errors import WorkloadError
 ATARI_FRAME_STACK = 4
 ATARI_SCREEN = 84
 ATARI_NOOP_MAX = 30
+
+ENTRY_POINT_GROUP = "minions.envs"
+"""Entry-point group of declared env factories; `minions.envs:NAME` names one."""
+ACCEPTED_FORMS = (
+    "Accepted env ids: a registered gymnasium id (CartPole-v1, ALE/Pong-v5); "
+    "module:EnvId-v0 (importing the module registers that id); module:Class (a "
+    f"gymnasium.Env subclass); {ENTRY_POINT_GROUP}:NAME (a factory declared as entry point "
+    f"NAME in the {ENTRY_POINT_GROUP!r} group)"
+)
 
 
 @dataclass(frozen=True)
@@ -55,6 +87,119 @@ class SpaceInfo:
         return np.uint8 if self.image else np.float32
 
 
+class _EnvFolders(importlib.abc.MetaPathFinder):
+    """Finds the named top-level env packages in their folders, and nothing else.
+
+    Putting a whole folder on sys.path would let every module in it shadow
+    an installed one; this finder serves only the names it was given.
+    """
+
+    def __init__(self) -> None:
+        self.folders: dict[str, tuple[str, ...]] = {}
+        self.look_in_cwd = True
+        """False in a function: its working directory is never searched."""
+
+    def find_spec(self, fullname: str, path: Sequence[str] | None = None,
+                  target: ModuleType | None = None) -> importlib.machinery.ModuleSpec | None:
+        folders = self.folders.get(fullname) if path is None else None
+        if not folders:
+            return None
+        return importlib.machinery.PathFinder.find_spec(fullname, list(folders))
+
+    def add(self, names: Iterable[str], folders: Sequence[str]) -> None:
+        for name in names:
+            self.folders[name] = tuple(dict.fromkeys((*self.folders.get(name, ()), *folders)))
+        if self not in sys.meta_path:
+            sys.meta_path.insert(0, self)
+        importlib.invalidate_caches()
+
+
+_FOLDERS = _EnvFolders()
+
+
+def _top(module_name: str) -> str:
+    return module_name.partition(".")[0]
+
+
+def limit_env_imports(modules: Sequence[str], folders: Sequence[str]) -> frozenset[str]:
+    """Make this process a function's: it imports only the env `modules`, each from
+    the installed packages or from `folders` (their top-level packages only),
+    never from the working directory. Returns the allowed set, for check_env_allowed."""
+    _FOLDERS.look_in_cwd = False
+    if modules and folders:
+        _FOLDERS.add({_top(m) for m in modules}, folders)
+    return frozenset(modules)
+
+
+def _module_name(env_id: str, module_name: str) -> str:
+    if not all(part.isidentifier() for part in module_name.split(".")):
+        raise WorkloadError(f"environment {env_id!r}: {module_name!r} is not a module name. "
+                            f"{ACCEPTED_FORMS}")
+    return module_name
+
+
+def _declared(env_id: str, name: str) -> EntryPoint:
+    """The entry point that declares factory `name` (read from metadata: nothing imported)."""
+    found = {ep.value: ep for ep in entry_points(group=ENTRY_POINT_GROUP, name=name)}
+    if not found:
+        have = ", ".join(sorted(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)))
+        raise WorkloadError(
+            f"environment {env_id!r}: no env factory named {name!r} is declared here "
+            f"(declared: {have or 'none'}); declare it in the distribution that holds it, "
+            f'`[project.entry-points."{ENTRY_POINT_GROUP}"] {name} = "package.module:function"` '
+            "in its pyproject.toml, and install it (in the function image too)")
+    if len(found) > 1:
+        raise WorkloadError(f"environment {env_id!r}: {name!r} is declared {len(found)} times "
+                            f"({', '.join(sorted(found))}); uninstall all but one")
+    [ep] = found.values()
+    return ep
+
+
+def env_modules(env_id: str) -> tuple[str, ...]:
+    """The modules that making `env_id` imports (none for a registered id); nothing
+    is imported to find out."""
+    if ":" not in env_id:
+        return ()
+    module_name, _, attr = env_id.partition(":")
+    if module_name == ENTRY_POINT_GROUP:
+        return (_module_name(env_id, _declared(env_id, attr).module),)
+    return (_module_name(env_id, module_name),)
+
+
+def check_env_allowed(env_id: str, allowed: Collection[str]) -> None:
+    """Refuse, before any import, an env whose module is not one of `allowed`."""
+    for module_name in env_modules(env_id):
+        if module_name not in allowed:
+            raise WorkloadError(
+                f"environment {env_id!r} imports module {module_name!r}, which this function "
+                "may not import: a function imports only the env modules its driver's config "
+                f"names (MINIONS_ENV_MODULES: {', '.join(sorted(allowed)) or 'none'}); run "
+                "the driver with this env id and it passes the module to its functions")
+
+
+def function_settings(env_id: str) -> dict[str, str]:
+    """The runtime settings that let a function import `env_id`'s module, and only it:
+    MINIONS_ENV_MODULES, and MINIONS_ENV_PATH with the folders this process found
+    their top-level packages in (none for a registered id)."""
+    modules = env_modules(env_id)
+    if not modules:
+        return {}
+    folders: dict[str, None] = {}
+    for top in dict.fromkeys(_top(m) for m in modules):
+        try:
+            spec = importlib.util.find_spec(top)
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None:
+            continue
+        if spec.submodule_search_locations:
+            folders.update((str(Path(p).parent), None) for p in spec.submodule_search_locations)
+        elif spec.has_location and spec.origin:
+            folders[str(Path(spec.origin).parent)] = None
+    return {"MINIONS_ENV_MODULES": ",".join(modules),
+            "MINIONS_ENV_PATH": os.pathsep.join(folders)}
+
+
 def _register_ale(env_id: str) -> None:
     """Register ale-py's games (ALE/..., ...NoFrameskip-v4) if it is installed."""
     try:
@@ -69,33 +214,99 @@ def _register_ale(env_id: str) -> None:
     gym.register_envs(ale_py)
 
 
-def _resolve_spec(env_id: str) -> gym.envs.registration.EnvSpec:
-    """The EnvSpec that `env_id` names (see the module docstring)."""
-    if ":" in env_id:
-        module_name, _, attr = env_id.partition(":")
+def _import(env_id: str, module_name: str) -> ModuleType:
+    """Import an env module; in the driver, a top-level package that is not
+    installed is looked for in the working directory (that package only)."""
+    _module_name(env_id, module_name)
+    top = _top(module_name)
+    try:
         try:
-            module = importlib.import_module(module_name)
-        except ImportError as exc:
-            raise WorkloadError(
-                f"environment {env_id!r}: module {module_name!r} cannot be imported here "
-                f"({exc}). It must be importable by the driver and by every function "
-                "(install it, or run from the folder that holds it / set PYTHONPATH)"
-            ) from exc
-        if attr in gym.registry:
-            return gym.spec(attr)
-        target = getattr(module, attr, None)
-        if target is None:
-            raise WorkloadError(
-                f"environment {env_id!r}: module {module_name!r} has no attribute {attr!r} "
-                "and registers no gymnasium id of that name"
-            )
-        if not callable(target):
-            raise WorkloadError(
-                f"environment {env_id!r}: {attr!r} is a {type(target).__name__}; name a "
-                "gym.Env subclass or a function that returns an env"
-            )
-        return gym.envs.registration.EnvSpec(id=f"{module_name}.{attr}",
-                                             entry_point=_entry_point(env_id, target))
+            return importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            cwd = os.getcwd()
+            if not (_FOLDERS.look_in_cwd and exc.name == top
+                    and importlib.machinery.PathFinder.find_spec(top, [cwd]) is not None):
+                raise
+            _FOLDERS.add([top], [cwd])
+            return importlib.import_module(module_name)
+    except ImportError as exc:
+        if _FOLDERS.look_in_cwd:
+            where = (f"The driver imports an env module from its installed packages or, when "
+                     f"its top-level package {top!r} is not installed, from the folder it runs "
+                     f"in ({os.getcwd()}): install it, or run from the folder that holds "
+                     f"{top}/ or {top}.py")
+        else:
+            folders = _FOLDERS.folders.get(top, ())
+            where = ("A function imports env modules from its installed packages and from the "
+                     "folders its driver found them in (MINIONS_ENV_PATH: "
+                     f"{os.pathsep.join(folders) or 'none'}), never from its working directory; "
+                     "on a container backend, install the module in the function image")
+        raise WorkloadError(
+            f"environment {env_id!r}: module {module_name!r} cannot be imported ({exc}). "
+            f"{where}") from exc
+
+
+def _is_env_class(target: object) -> bool:
+    return (inspect.isclass(target) and issubclass(target, gym.Env)
+            and not issubclass(target, gym.Wrapper) and target is not gym.Env
+            and not inspect.isabstract(target))
+
+
+def _refusal(env_id: str, module_name: str, attr: str, target: object) -> WorkloadError:
+    """Why `target` is not an env, and what would be."""
+    if inspect.isclass(target) and issubclass(target, gym.Wrapper):
+        what = f"{attr!r} is a gymnasium.Wrapper, which needs an env to wrap"
+    elif inspect.isclass(target):
+        what = f"{attr!r} is a class that is not a concrete gymnasium.Env subclass"
+    elif callable(target):
+        what = (f"{attr!r} is a {type(target).__name__}: minions calls a function only when "
+                f"it is declared as an env factory. Declare it as an entry point, "
+                f'`[project.entry-points."{ENTRY_POINT_GROUP}"] NAME = "{module_name}:{attr}"` '
+                f"in its distribution's pyproject.toml, and use {ENTRY_POINT_GROUP}:NAME; or "
+                f"register a gymnasium id for it in {module_name} (`gymnasium.register("
+                f'id="MyEnv-v0", entry_point={attr})`) and use {module_name}:MyEnv-v0')
+    else:
+        what = f"{attr!r} is a {type(target).__name__}, not a gymnasium.Env subclass"
+    return WorkloadError(f"environment {env_id!r} is refused: {what}. {ACCEPTED_FORMS}")
+
+
+def _resolve_spec(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The EnvSpec that `env_id` names (see the module docstring); nothing is
+    called until it is known to make an env."""
+    if ":" not in env_id:
+        return _registered(env_id)
+    module_name, _, attr = env_id.partition(":")
+    if module_name == ENTRY_POINT_GROUP:
+        return _declared_spec(env_id, attr)
+    module = _import(env_id, module_name)
+    if attr in gym.registry:
+        return gym.registry[attr]
+    target = getattr(module, attr, None) if attr.isidentifier() else None
+    if target is None:
+        raise WorkloadError(
+            f"environment {env_id!r}: module {module_name!r} has no attribute {attr!r} "
+            f"and registers no gymnasium id of that name. {ACCEPTED_FORMS}")
+    if not _is_env_class(target):
+        raise _refusal(env_id, module_name, attr, target)
+    return gym.envs.registration.EnvSpec(id=f"{module_name}.{attr}", entry_point=target)
+
+
+def _declared_spec(env_id: str, name: str) -> gym.envs.registration.EnvSpec:
+    ep = _declared(env_id, name)
+    _import(env_id, ep.module)
+    try:
+        target = ep.load()
+    except (ImportError, AttributeError) as exc:
+        raise WorkloadError(f"environment {env_id!r}: entry point {name} = {ep.value!r} "
+                            f"cannot be loaded ({exc}); fix the declaration") from exc
+    if not callable(target):
+        raise WorkloadError(f"environment {env_id!r}: entry point {name} = {ep.value!r} is a "
+                            f"{type(target).__name__}; declare a function that returns an env")
+    return gym.envs.registration.EnvSpec(id=f"{ENTRY_POINT_GROUP}.{name}",
+                                         entry_point=_entry_point(env_id, target))
+
+
+def _registered(env_id: str) -> gym.envs.registration.EnvSpec:
     if env_id not in gym.registry:
         _register_ale(env_id)
     try:
@@ -103,8 +314,8 @@ def _resolve_spec(env_id: str) -> gym.envs.registration.EnvSpec:
     except gym.error.Error as exc:
         raise WorkloadError(
             f"unknown environment id {env_id!r}: {exc}. Check the spelling "
-            "(e.g. CartPole-v1, Hopper-v5, ALE/SpaceInvaders-v5), name a class or entry "
-            "point as module:attr, or install the package that registers it."
+            "(e.g. CartPole-v1, Hopper-v5, ALE/SpaceInvaders-v5) or install the package "
+            f"that registers it. {ACCEPTED_FORMS}"
         ) from exc
 
 
