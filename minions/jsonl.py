@@ -12,13 +12,15 @@ import os
 from pathlib import Path
 from typing import Any
 
+from minions import rundir
 from minions.errors import RunDirectoryError
 
 
 def append(path: Path, record: dict[str, Any]) -> None:
-    """Append one record; a failed write becomes a RunDirectoryError naming the file."""
+    """Append one record (the file is 0600); a failed write becomes a RunDirectoryError
+    naming the file."""
     try:
-        with path.open("a") as fh:
+        with rundir.open_private(path, "a") as fh:
             fh.write(json.dumps(record) + "\n")
     except OSError as exc:
         raise RunDirectoryError(

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from minions import jsonl
+from minions import jsonl, rundir
 from minions.backend import Backend
 from minions.billing import Ledger
 from minions.errors import MinionsError, RunDirectoryError
@@ -133,7 +133,7 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
     torch.save(obj, buffer)  # serialised in memory: a failed write is a plain OSError
     tmp = path.with_suffix(path.suffix + ".tmp")
     try:
-        with tmp.open("wb") as fh:
+        with rundir.open_private(tmp, "wb") as fh:
             fh.write(buffer.getbuffer())
             fh.flush()
             os.fsync(fh.fileno())
@@ -153,9 +153,7 @@ def truncate_metrics(path: Path, last_round: int) -> None:
     if not path.exists():
         return
     kept = [r for r in jsonl.read(path) if r["round"] <= last_round]
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-    os.replace(tmp, path)
+    rundir.write_private(path, "".join(json.dumps(r) + "\n" for r in kept))
 
 
 def sweep_orphans(backend: Backend, ledger: Ledger, run_id: str) -> int:
