@@ -85,10 +85,11 @@ def deploy(config_file: Path | None, resume_dir: Path | None, **kwargs: Any) -> 
 
     Exit code 0 only when the target reward is reached.
     """
-    from minions.report import RunDisplay, print_summary
-    from minions.trainer import Trainer
-
+    trainer = None
     try:
+        from minions.report import RunDisplay, print_summary
+        from minions.trainer import Trainer
+
         run_flags, workload_flags = _split(kwargs, RunConfig), _split(kwargs, WorkloadConfig)
         if resume_dir is not None:
             if config_file is not None or workload_flags:
@@ -99,27 +100,36 @@ def deploy(config_file: Path | None, resume_dir: Path | None, **kwargs: Any) -> 
         else:
             config = load_config(config_file, run_flags, workload_flags)
             trainer = Trainer(config)
-    except MinionsError as exc:
-        _fail(exc)
-    _sigterm_as_interrupt()
-    display = RunDisplay(config.run.max_rounds, trainer.target, enabled=config.run.progress)
-    trainer.on_round = display.update
-    click.echo(f"{'resuming ' if trainer.resuming else ''}run {trainer.run_id}: "
-               f"{config.workload.env_id} on backend "
-               f"{config.run.backend}, {config.run.actors} actors, target "
-               f"{trainer.target}, budget ${config.run.budget:.2f}", err=True)
-    try:
+        _sigterm_as_interrupt()
+        display = RunDisplay(config.run.max_rounds, trainer.target, enabled=config.run.progress)
+        trainer.on_round = display.update
+        click.echo(f"{'resuming ' if trainer.resuming else ''}run {trainer.run_id}: "
+                   f"{config.workload.env_id} on backend "
+                   f"{config.run.backend}, {config.run.actors} actors, target "
+                   f"{trainer.target}, budget ${config.run.budget:.2f}", err=True)
         with display:
             summary = trainer.run()
     except KeyboardInterrupt:
-        click.secho("interrupted: every instance of the run was terminated; continue with "
-                    f"`minions deploy --resume {trainer.run_dir}`", fg="yellow", err=True)
-        print_summary(trainer.summary)
-        sys.exit(130)
+        _interrupted(trainer)
     except MinionsError as exc:
         _fail(exc)
     print_summary(summary)
     sys.exit(0 if summary.target_reached else 1)
+
+
+def _interrupted(trainer: Any) -> None:
+    """Say what a Ctrl-C (or SIGTERM) stopped, print what the run got to, exit 130."""
+    if trainer is None or not (trainer.run_dir / "config.json").exists():
+        click.secho("interrupted before the run started: nothing was launched", fg="yellow",
+                    err=True)
+    else:
+        click.secho("interrupted: every instance of the run was terminated; continue with "
+                    f"`minions deploy --resume {trainer.run_dir}`", fg="yellow", err=True)
+    if trainer is not None and trainer.summary is not None:
+        from minions.report import print_summary
+
+        print_summary(trainer.summary)
+    sys.exit(130)
 
 
 @main.command()

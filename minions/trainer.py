@@ -10,6 +10,7 @@ the target reward, the budget or the round limit.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 from tenacity import Retrying, retry_if_exception_type, stop_after_attempt
 
-from minions import jsonl, plugins
+from minions import jsonl, plugins, rundir
 from minions.backend import Backend, BackendContext, LaunchSpec, Resources
 from minions.billing import Ledger
 from minions.budget import TERMINATE_MARGIN_S, OpenLife, RoundLimits, affordable_actors
@@ -44,7 +45,7 @@ from minions.recovery import (
 from minions.scheduling import RoundState, Scheduler, load_scheduler
 from minions.serde import content_hash, state_hash
 from minions.tls import make_run_certificate
-from minions.workload.envs import describe
+from minions.workload.envs import describe, function_settings
 from minions.workload.normalize import RunningMeanStd, discounted_returns
 from minions.workload.policy import ActorCritic
 from minions.workload.ppo import make_optimizer
@@ -132,6 +133,18 @@ class RunSummary:
     """I_max the run used: the config's, cut by the backend's quota."""
 
 
+@dataclass
+class _Opened:
+    """What `Trainer.run` has set up so far: its summary reports what is there."""
+
+    start: float = field(default_factory=time.monotonic)
+    run_dir: bool = False
+    """The run folder was created (or checked): summary.json may be written there."""
+    ledger: Ledger | None = None
+    state: TrainingState | None = None
+    stop_reason: str = STOP_ROUNDS
+
+
 def new_run_id(name: str | None) -> str:
     return name or time.strftime("run-%Y%m%d-%H%M%S-") + secrets.token_hex(2)
 
@@ -175,12 +188,16 @@ class Trainer:
         """The state the scheduler decided the current round from."""
         self.obs_rms = RunningMeanStd(self.space.obs_shape)
         self.ret_rms = RunningMeanStd(())
+        self.summary: RunSummary | None = None
+        """Set when `run` ends, however it ends (None while it runs, or if it never did)."""
 
     @classmethod
     def resume(cls, run_dir: Path, run_overrides: dict[str, Any] | None = None,
                on_round: Callable[[RoundMetrics], None] | None = None) -> Trainer:
         """Continue the run in `run_dir` from its last checkpoint (`--resume`)."""
         run_dir = Path(run_dir)
+        if run_dir.is_dir():  # its config.json says what to run: read only the user's own
+            rundir.check_private(run_dir)
         config, run_id = load_run_config(run_dir, {**(run_overrides or {}),
                                                    "runs_root": str(run_dir.parent)})
         if run_dir.name != run_id:
@@ -195,7 +212,10 @@ class Trainer:
             run_id=self.run_id, role=role,
             resources=self.actor_resources if role == "actor" else self.learner_resources,
             environment={"MINIONS_IDLE_LIMIT_S": str(run.idle_limit_s),
-                         "MINIONS_MAX_LIFETIME_S": str(run.max_lifetime_s)},
+                         "MINIONS_MAX_LIFETIME_S": str(run.max_lifetime_s),
+                         "MINIONS_CALL_TIMEOUT_S": str(run.call_timeout_s),
+                         # the run's env module, the only one its functions may import
+                         **function_settings(self.config.workload.env_id)},
             secrets={"MINIONS_TOKEN": self.token,
                      **(self.certificate.secrets() if self.certificate else {})},
             expires_at=time.time() + run.max_lifetime_s,
@@ -217,22 +237,23 @@ class Trainer:
 
     # ------------------------------------------------------------------ the run
     def _open_run_dir(self) -> None:
-        """Create the run folder (or check a resumed one) and fail early if it is unwritable."""
+        """Create the run folder 0700 (or check a resumed one is the user's alone) and fail
+        early if it is unwritable."""
         if not self.resuming and (self.run_dir / "config.json").exists():
             raise RunDirectoryError(
                 f"{self.run_dir} already holds a run; continue it with `minions deploy --resume "
                 f"{self.run_dir}`, or pick another --run-name")
+        rundir.open_run_dir(self.run_dir)
         try:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
             probe = self.run_dir / ".writable"
-            probe.write_text("")
+            rundir.open_private(probe, "w").close()
             probe.unlink()
         except OSError as exc:
             raise RunDirectoryError(
                 f"cannot write the run folder {self.run_dir}: {exc.strerror}; pass --runs-root "
                 "with a folder you can write") from exc
         if not self.resuming:
-            (self.run_dir / "config.json").write_text(json.dumps(
+            rundir.write_private(self.run_dir / "config.json", json.dumps(
                 run_config_record(self.config, self.run_id), indent=2, default=str))
 
     def _initial_state(self) -> TrainingState:
@@ -255,103 +276,147 @@ class Trainer:
             obs_rms=RunningMeanStd(self.space.obs_shape), ret_rms=RunningMeanStd(()))
 
     def run(self) -> RunSummary:
+        """Train round after round until the target, the budget or the round limit.
+
+        Everything is opened on an ExitStack entered before any I/O, so an error or a
+        Ctrl-C anywhere, the setup included, closes what was opened, terminates what
+        is left running and still writes the summary (`self.summary`, summary.json).
+        """
+        with contextlib.ExitStack() as stack:
+            opened = _Opened()
+            stack.push(lambda _type, exc, _tb: self._summarize(opened, exc))
+            pool, ledger, s = self._set_up(opened, stack)
+            opened.stop_reason = self._train(pool, ledger, s, opened.start)
+        assert self.summary is not None
+        return self.summary
+
+    def _set_up(self, opened: _Opened, stack: contextlib.ExitStack
+                ) -> tuple[WarmPool, Ledger, TrainingState]:
+        """Open the run folder, the backend, the ledger and the pool (each closed by
+        `stack`), remove what earlier drivers left, and load the state to start from."""
         run = self.config.run
         self._open_run_dir()
+        opened.run_dir = True
         context = BackendContext(runs_root=Path(run.runs_root), options=self.config.backend_options,
                                  run_id=self.run_id, run_dir=self.run_dir, token=self.token,
                                  tls_cert=self.certificate.cert_pem if self.certificate else None)
         backend: Backend = self.backend_cls(context)
-        ledger = Ledger(backend.price_sheet(), self.run_dir / "ledger.jsonl",
-                        {role: backend.price_sheet_for(role) for role in ("actor", "learner")})
+        stack.callback(self._close_backend, backend)
+        ledger = opened.ledger = Ledger(
+            backend.price_sheet(), self.run_dir / "ledger.jsonl",
+            {role: backend.price_sheet_for(role) for role in ("actor", "learner")})
         if self.resuming:
             live = {i.instance_id for i in backend.list_instances(self.run_id)}
             ledger.recover(live, run.max_lifetime_s + TERMINATE_MARGIN_S)
         sweep_orphans(backend, ledger, self.run_id)  # gc on start
+        self._fit_to(backend)
+        pool = WarmPool(backend, ledger, self._spec, self.token,
+                        WarmPolicy(run.keep_warm, run.warm_ttl_s),
+                        run.launch_timeout_s, run.call_timeout_s)
+        stack.callback(pool.close)
+        s = opened.state = self._initial_state()
+        self.obs_rms, self.ret_rms = s.obs_rms, s.ret_rms
+        opened.start = time.monotonic() - s.elapsed
+        return pool, ledger, s
+
+    def _fit_to(self, backend: Backend) -> None:
+        """Take the sizes the backend bills, and cut I_max to its quota."""
         self.actor_billed = backend.billed_resources(self.actor_resources)
         self.learner_billed = backend.billed_resources(self.learner_resources)
         quota = backend.max_instances(self.actor_resources)
         if quota is not None and quota - 1 < self.max_actors:  # one slot for the learner
             self.max_actors = max(1, quota - 1)
             log.warning("the backend's quota allows %d instances: I_max cut from %d to %d",
-                        quota, run.max_actors, self.max_actors)
-        pool = WarmPool(backend, ledger, self._spec, self.token,
-                        WarmPolicy(run.keep_warm, run.warm_ttl_s),
-                        run.launch_timeout_s, run.call_timeout_s)
+                        quota, self.config.run.max_actors, self.max_actors)
 
-        s = self._initial_state()
-        self.obs_rms, self.ret_rms = s.obs_rms, s.ret_rms
-        start = time.monotonic() - s.elapsed
-        stop_reason = STOP_ROUNDS
-        metrics_path = self.run_dir / "metrics.jsonl"
+    def _close_backend(self, backend: Backend) -> None:
+        """Terminate what the run still has running (launches a Ctrl-C cut short too),
+        then close the backend."""
         try:
-            for k in range(s.round + 1, run.max_rounds + 1):
-                pool.reap()
-                self._last_state = s.round_state
-                wanted = min(self.scheduler.decide(s.round_state), self.max_actors)
-                actors = self._affordable_actors(ledger, wanted, pool.warm_count("actor"))
-                if actors < 1:
-                    stop_reason = STOP_BUDGET
-                    break
-                cost_before = ledger.total()
-                m, s.weights, s.optimizer, s.kl_coef = self._round(
-                    k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef)
-                s.round, s.env_steps = k, s.env_steps + m.env_steps
-                m.total_env_steps = s.env_steps
-                m.round_cost = ledger.total() - cost_before
-                m.total_cost = ledger.total()
-                m.budget_left = run.budget - m.total_cost
-                m.elapsed = s.elapsed = time.monotonic() - start
-                if m.reward_mean is not None:
-                    s.rewards.append(m.reward_mean)
-                s.round_state = RoundState(
-                    k, m.learner_loss,
-                    m.reward_mean if m.reward_mean is not None else s.round_state.reward,
-                    m.kl, m.learner_time, m.actor_time_mean, m.round_time, m.budget_left,
-                    self.max_actors)
-                s.scheduler = self.scheduler.state_dict()
-                jsonl.append(metrics_path, asdict(m))
-                if k % run.checkpoint_every == 0:
-                    save_checkpoint(self.run_dir, self.run_id, self.config.workload.to_json(), s)
-                if self.on_round:
-                    self.on_round(m)
-                if self.target is not None and m.reward_mean is not None \
-                        and m.reward_mean >= self.target:
-                    stop_reason = STOP_TARGET
-                    break
-        except KeyboardInterrupt:
-            stop_reason = STOP_INTERRUPTED
-            raise
-        except Exception as exc:
-            stop_reason = f"error: {exc}"
-            raise
-        finally:
-            pool.close()
             leftovers = backend.list_instances(self.run_id)
             if leftovers:
                 log.warning("terminating %d leftover instances", len(leftovers))
                 backend.terminate(leftovers)
+        finally:
             backend.close()
-            wall = time.monotonic() - start
-            # a server cluster pays on-demand rates, whatever capacity the actors used
-            cluster_rate = (self.max_actors * ledger.prices.rate(self.actor_billed)
-                            + ledger.sheet("learner").rate(self.learner_billed))
-            sheets = {role: ledger.sheet(role).name for role in ("actor", "learner")}
-            summary = RunSummary(
-                run_id=self.run_id, run_dir=str(self.run_dir), stop_reason=stop_reason,
-                target=self.target, target_reached=stop_reason == STOP_TARGET, rounds=s.round,
-                env_steps=s.env_steps, wall_seconds=wall,
-                cost=ledger.total(), budget=run.budget,
-                final_reward=s.rewards[-1] if s.rewards else None,
-                best_reward=max(s.rewards) if s.rewards else None,
-                price_sheet=ledger.prices.name if len(set(sheets.values())) == 1 else
-                "; ".join(f"{role}s: {name}" for role, name in sheets.items()),
-                fixed_cluster_cost=cluster_rate * wall,
-                ledger=ledger.summary(), interruptions=self.interruptions,
-                max_actors=self.max_actors,
-            )
-            (self.run_dir / "summary.json").write_text(json.dumps(asdict(summary), indent=2))
-            self.summary = summary
-        return summary
+
+    def _summarize(self, opened: _Opened, exc: BaseException | None) -> None:
+        """Set `self.summary` from what the run got to, and write it to summary.json
+        once the run folder is the run's (never into a folder that was refused, and
+        not over a resumed run's summary before its checkpoint was even loaded)."""
+        run, s, ledger = self.config.run, opened.state, opened.ledger
+        stop_reason = (STOP_INTERRUPTED if isinstance(exc, KeyboardInterrupt)
+                       else opened.stop_reason if exc is None else f"error: {exc}")
+        wall = time.monotonic() - opened.start
+        rewards = s.rewards if s is not None else []
+        self.summary = RunSummary(
+            run_id=self.run_id, run_dir=str(self.run_dir), stop_reason=stop_reason,
+            target=self.target, target_reached=stop_reason == STOP_TARGET,
+            rounds=s.round if s is not None else 0, env_steps=s.env_steps if s is not None else 0,
+            wall_seconds=wall, cost=ledger.total() if ledger else 0.0, budget=run.budget,
+            final_reward=rewards[-1] if rewards else None,
+            best_reward=max(rewards) if rewards else None,
+            price_sheet=self._price_sheet_name(ledger),
+            fixed_cluster_cost=self._cluster_rate(ledger) * wall,
+            ledger=ledger.summary() if ledger else {}, interruptions=self.interruptions,
+            max_actors=self.max_actors,
+        )
+        if opened.run_dir and not (self.resuming and s is None):  # keep the earlier one
+            rundir.write_private(self.run_dir / "summary.json",
+                                 json.dumps(asdict(self.summary), indent=2))
+
+    def _price_sheet_name(self, ledger: Ledger | None) -> str:
+        if ledger is None:
+            return ""
+        sheets = {role: ledger.sheet(role).name for role in ("actor", "learner")}
+        return ledger.prices.name if len(set(sheets.values())) == 1 else \
+            "; ".join(f"{role}s: {name}" for role, name in sheets.items())
+
+    def _cluster_rate(self, ledger: Ledger | None) -> float:
+        """What a second of the fixed cluster costs: max_actors actor machines and a
+        learner machine, at on-demand rates whatever capacity the actors used."""
+        if ledger is None:
+            return 0.0
+        return (self.max_actors * ledger.prices.rate(self.actor_billed)
+                + ledger.sheet("learner").rate(self.learner_billed))
+
+    def _train(self, pool: WarmPool, ledger: Ledger, s: TrainingState, start: float) -> str:
+        """The round loop, from the round after `s`; returns why it stopped."""
+        run = self.config.run
+        metrics_path = self.run_dir / "metrics.jsonl"
+        for k in range(s.round + 1, run.max_rounds + 1):
+            pool.reap()
+            self._last_state = s.round_state
+            wanted = min(self.scheduler.decide(s.round_state), self.max_actors)
+            actors = self._affordable_actors(ledger, wanted, pool.warm_count("actor"))
+            if actors < 1:
+                return STOP_BUDGET
+            cost_before = ledger.total()
+            m, s.weights, s.optimizer, s.kl_coef = self._round(
+                k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef)
+            s.round, s.env_steps = k, s.env_steps + m.env_steps
+            m.total_env_steps = s.env_steps
+            m.round_cost = ledger.total() - cost_before
+            m.total_cost = ledger.total()
+            m.budget_left = run.budget - m.total_cost
+            m.elapsed = s.elapsed = time.monotonic() - start
+            if m.reward_mean is not None:
+                s.rewards.append(m.reward_mean)
+            s.round_state = RoundState(
+                k, m.learner_loss,
+                m.reward_mean if m.reward_mean is not None else s.round_state.reward,
+                m.kl, m.learner_time, m.actor_time_mean, m.round_time, m.budget_left,
+                self.max_actors)
+            s.scheduler = self.scheduler.state_dict()
+            jsonl.append(metrics_path, asdict(m))
+            if k % run.checkpoint_every == 0:
+                save_checkpoint(self.run_dir, self.run_id, self.config.workload.to_json(), s)
+            if self.on_round:
+                self.on_round(m)
+            if self.target is not None and m.reward_mean is not None \
+                    and m.reward_mean >= self.target:
+                return STOP_TARGET
+        return STOP_ROUNDS
 
     def _round(
         self, k: int, actors: int, pool: WarmPool, ledger: Ledger, weights: Arrays,

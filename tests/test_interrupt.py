@@ -1,0 +1,110 @@
+"""A Ctrl-C at any moment of a run's start: everything opened is closed, nothing is left
+running, a summary says "interrupted", and `minions deploy` exits 130 without a traceback."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import pytest
+
+from minions.backend import Instance, LaunchSpec, PriceSheet
+from minions.config import load_config
+from minions.testing import kill_resume
+from minions.trainer import Trainer
+from minions_local import LocalBackend
+from tests.conftest import run_instance_ids, runtime_pids
+
+DEPLOY = [*kill_resume.DEPLOY, "--backend", "local", "--target", "1e9", "--max-rounds", "50",
+          "--actors", "2", "--num-envs", "2", "--steps-per-env", "32", "--epochs", "1"]
+
+
+class CtrlC(LocalBackend):
+    """The local backend, with a Ctrl-C landing in one of its verbs (once, on the main
+    thread: the only one a real Ctrl-C reaches)."""
+
+    verb = ""
+    closed = 0
+
+    def _maybe_interrupt(self, verb: str) -> None:
+        if type(self).verb == verb and threading.current_thread() is threading.main_thread():
+            type(self).verb = ""
+            raise KeyboardInterrupt
+
+    def price_sheet(self) -> PriceSheet:
+        self._maybe_interrupt("price_sheet")
+        return super().price_sheet()
+
+    def list_instances(self, run_id: str | None = None) -> list[Instance]:
+        self._maybe_interrupt("list_instances")
+        return super().list_instances(run_id)
+
+    def launch(self, specs: Sequence[LaunchSpec]) -> list[Instance]:
+        started = super().launch(specs)   # real processes, not yet handed to the pool
+        self._maybe_interrupt("launch")
+        return started
+
+    def close(self) -> None:
+        type(self).closed += 1
+        super().close()
+
+
+@pytest.mark.parametrize("verb", ["price_sheet", "list_instances", "launch"])
+def test_an_interrupt_during_the_setup_closes_everything_and_writes_a_summary(
+        tmp_path: Path, verb: str) -> None:
+    config = load_config(None, {"runs_root": str(tmp_path), "run_name": verb, "max_rounds": "2",
+                                "actors": "2", "progress": "false"},
+                         {"num_envs": "2", "steps_per_env": "32", "epochs": "1"})
+    trainer = Trainer(config)
+    trainer.backend_cls = CtrlC
+    CtrlC.verb, CtrlC.closed = verb, 0
+    with pytest.raises(KeyboardInterrupt):
+        trainer.run()
+    assert CtrlC.verb == ""                       # the interrupt did land in `verb`
+    assert CtrlC.closed == 1
+    assert trainer.summary is not None and trainer.summary.stop_reason == "interrupted"
+    assert trainer.summary.rounds == 0
+    written = json.loads((tmp_path / verb / "summary.json").read_text())
+    assert written["stop_reason"] == "interrupted"
+    ids = run_instance_ids(tmp_path / verb)
+    assert bool(ids) == (verb == "launch")        # the launch did start runtimes ...
+    assert runtime_pids(ids) == []                # ... and none is left
+    assert not list((tmp_path / verb).glob("instances/*.json"))
+
+
+def first_stderr_line(proc: subprocess.Popen[str], prefix: str) -> Callable[[], bool]:
+    def seen() -> bool:
+        assert proc.stderr is not None
+        line = proc.stderr.readline()
+        return line.startswith(prefix) or line == ""
+    return seen
+
+
+@pytest.mark.parametrize("moment", ["banner", "first launch", "first ledger line"])
+def test_ctrl_c_early_in_a_deploy_exits_130_and_leaves_nothing(tmp_path: Path,
+                                                              moment: str) -> None:
+    run_dir = tmp_path / "runs" / "early"
+    proc = subprocess.Popen([*DEPLOY, "--runs-root", str(tmp_path / "runs"), "--run-name",
+                             "early"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=tmp_path)
+    ready: Callable[[], bool] = {
+        "banner": first_stderr_line(proc, "run early:"),   # the driver is about to run
+        "first launch": lambda: bool(list(run_dir.glob("logs/*.log"))),
+        "first ledger line": (run_dir / "ledger-open.jsonl").exists,
+    }[moment]
+    deadline = time.monotonic() + 120
+    while not ready() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert proc.poll() is None, "the run ended before the interrupt"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-3000:]
+    assert "interrupted" in err
+    assert "Traceback" not in err and "AttributeError" not in err, err[-3000:]
+    assert runtime_pids(run_instance_ids(run_dir)) == []
+    assert not list(run_dir.glob("instances/*.json"))
