@@ -16,7 +16,7 @@ import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from minions import serde, tls
-from minions.errors import FunctionError, LaunchError, WireError
+from minions.errors import FunctionError, LaunchError, NonFiniteError, WireError
 from minions.protocol import Arrays, LearnResult, LearnTask, SampleResult, SampleTask
 from minions.runtime.server import SERVICE_NAME, TOKEN_HEADER
 from minions.v1 import function_pb2 as pb
@@ -44,10 +44,14 @@ def channel_options() -> list[tuple[str, int]]:
 
 
 def open_channel(address: str, tls_cert: bytes | None = None) -> grpc.Channel:
-    """A channel to one function: plaintext, or TLS trusting only the run's certificate."""
+    """A channel to one function: plaintext, or TLS trusting only the run's certificate.
+
+    The certificate is the sole trust root and must be an end entity
+    (`tls.pinned_root`): only then does BoringSSL accept it and nothing else.
+    """
     if tls_cert is None:
         return grpc.insecure_channel(address, options=channel_options())
-    credentials = grpc.ssl_channel_credentials(root_certificates=tls_cert)
+    credentials = grpc.ssl_channel_credentials(root_certificates=tls.pinned_root(tls_cert))
     options: list[tuple[str, Any]] = [*channel_options(),
                                       ("grpc.ssl_target_name_override", tls.SERVER_NAME)]
     return grpc.secure_channel(address, credentials, options=options)
@@ -175,6 +179,9 @@ class FunctionClient:
 
         result, sent, received = self._with_cache("Sample", task.weights_hash, call)
         self.cached_hash = task.weights_hash
+        bad = serde.first_non_finite(result.rollout)
+        if bad is not None:  # never batched for the learner: the run stops here
+            raise NonFiniteError(self.instance_id, "Sample", f"a rollout ({bad!r})")
         self.last = CallTiming(time.perf_counter() - start, sent, received)
         return result
 
@@ -191,6 +198,9 @@ class FunctionClient:
 
         reply, sent = self._with_cache("Learn", task.state_hash, call)
         result = serde.learn_reply_from_proto(reply, MAX_RESULT_BYTES)
+        bad = serde.first_non_finite(result.weights) or serde.first_non_finite(result.optimizer)
+        if bad is not None:  # never used, never checkpointed: the run stops here
+            raise NonFiniteError(self.instance_id, "Learn", f"learner state ({bad!r})")
         self.cached_hash = result.state_hash
         self.last = CallTiming(time.perf_counter() - start, sent, reply.ByteSize())
         return result
