@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import tomllib
@@ -55,6 +56,31 @@ def one_of(*choices: str) -> Check:
 # ----------------------------------------------------------------------------- workload
 
 
+MAX_POLICY_PARAMS = 20_000_000
+"""The most values (parameters and statistics) a policy may hold, actor and critic
+together: 80 MB of float32 weights. The paper's networks are far below it: 2 x 256
+MLPs hold 0.1-0.3M for MuJoCo's observations, the Atari CNN 2M for 4 x 84 x 84 frames.
+Checked here on the hidden layers alone, and with the env's spaces by
+minions.workload.policy.policy_size before any policy is built."""
+
+
+def hidden_layer_parameters(hidden: tuple[int, ...]) -> int:
+    """Parameters between the hidden layers of both networks (a lower bound on the
+    policy's size, whatever the env)."""
+    return 2 * sum(a * b + b for a, b in itertools.pairwise(hidden))
+
+
+def _check_hidden_sizes(v: tuple[int, ...]) -> str | None:
+    if not (v and len(v) <= 16 and all(0 < h <= 16384 for h in v)):
+        return "needs 1 to 16 widths, each in 1..16384"
+    size = hidden_layer_parameters(v)
+    if size > MAX_POLICY_PARAMS:
+        return (f"gives the policy and critic {size:,} parameters between their hidden "
+                f"layers alone, more than the {MAX_POLICY_PARAMS:,} a policy may hold "
+                f"(use fewer or narrower layers, e.g. 256,256)")
+    return None
+
+
 @dataclass
 class WorkloadConfig:
     """What is trained and how: the environment, the policy and PPO.
@@ -67,8 +93,7 @@ class WorkloadConfig:
     steps_per_env: int = opt(512, "steps each actor takes per environment per round", positive)
     hidden_sizes: tuple[int, ...] = opt(
         (256, 256), "hidden layer widths of the policy and of the critic (tanh MLPs)",
-        lambda v: None if v and len(v) <= 16 and all(0 < h <= 16384 for h in v)
-        else "needs 1 to 16 widths, each in 1..16384",
+        _check_hidden_sizes,
     )
     learning_rate: float = opt(3e-3, "Adam learning rate of the policy and critic", positive, "lr")
     gamma: float = opt(0.99, "discount factor", unit_interval)

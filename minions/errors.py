@@ -58,3 +58,21 @@ class RunDirectoryError(MinionsError):
 
 class WorkloadError(MinionsError):
     """The environment or policy cannot be built (unknown id, unsupported space)."""
+
+
+class NonFiniteError(MinionsError):
+    """A function answered with NaN or infinite numbers (policy weights, a rollout).
+
+    Never retried: the run stops before using them, so its last checkpoint
+    holds the last good state.
+    """
+
+    def __init__(self, instance_id: str, method: str, what: str) -> None:
+        self.instance_id = instance_id
+        self.method = method
+        super().__init__(
+            f"{method} on instance {instance_id} answered with {what} holding NaN or inf; "
+            "the run stopped without using it, and its last checkpoint (checkpoint.pt in the "
+            "run folder) still holds the last good state. Continue from it with `minions "
+            "deploy --resume <run folder>`; if it happens again, training diverged there: "
+            "start a new run with a lower learning_rate (or max_grad_norm)")

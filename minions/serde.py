@@ -13,6 +13,10 @@ than streaming them raw (bench/overheads.py, part c). A compressed chunk
 declares its raw size; the reader checks that size against the array and
 its limits before it decompresses, and refuses data that would not
 decompress to exactly that size (so a decompression bomb costs nothing).
+What a message may make the reader hold grows with what it sent: its
+chunks may decompress to at most MAX_EXPANSION (128) times their bytes,
+and an array's buffer is allocated only once the bytes received pay for
+it, so declaring a 4 GiB array reserves nothing.
 Stacked frames (steps, envs, K, H, W) go as each frame once
 (minions.workload.framestack), a quarter of the bytes to compress.
 """
@@ -26,6 +30,7 @@ import os
 from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import lz4.block
 import numpy as np
@@ -146,15 +151,16 @@ def arrays_to_chunks(
             yield from array_chunks(part_name, part, chunk_bytes, compress)
 
 
-def chunk_raw_size(chunk: pb.ArrayChunk, room: int) -> int:
+def chunk_raw_size(chunk: pb.ArrayChunk, room: int, data: bytes | None = None) -> int:
     """How many raw bytes `chunk` holds, refused unless 1..`room` (or an empty array's 0).
 
-    Read from the chunk's declaration, before anything is decompressed.
+    Read from the chunk's declaration, before anything is decompressed. `data` is
+    `chunk.data` where the caller has it (each read of the field copies it).
     """
     if chunk.compression == pb.COMPRESSION_NONE:
         if chunk.raw_size:
             raise WireError(f"array {chunk.name!r}: raw_size set on an uncompressed chunk")
-        size = len(chunk.data)
+        size = len(chunk.data if data is None else data)
     elif chunk.compression == pb.COMPRESSION_LZ4:
         size = chunk.raw_size
         if not 0 < size <= MAX_CHUNK_RAW_BYTES:
@@ -168,25 +174,69 @@ def chunk_raw_size(chunk: pb.ArrayChunk, room: int) -> int:
     return size
 
 
-def _decompress_into(chunk: pb.ArrayChunk, out: np.ndarray) -> None:
-    """Decompress an LZ4 chunk into `out`, which is exactly its declared size."""
+def _decompressed(name: str, offset: int, data: bytes, size: int) -> np.ndarray:
+    """An LZ4 block's raw bytes (uint8), which must be exactly its declared `size`."""
     try:
-        raw = lz4.block.decompress(chunk.data, uncompressed_size=out.size)
+        raw = lz4.block.decompress(data, uncompressed_size=size)
     except lz4.block.LZ4BlockError as exc:
-        raise WireError(f"array {chunk.name!r}: chunk at offset {chunk.offset} does not "
-                        f"decompress to its declared {out.size} bytes ({exc})") from None
-    if len(raw) != out.size:
-        raise WireError(f"array {chunk.name!r}: chunk at offset {chunk.offset} decompressed "
-                        f"to {len(raw)} bytes, declared {out.size}")
-    out[:] = np.frombuffer(raw, np.uint8)
+        raise WireError(f"array {name!r}: chunk at offset {offset} does not "
+                        f"decompress to its declared {size} bytes ({exc})") from None
+    if len(raw) != size:
+        raise WireError(f"array {name!r}: chunk at offset {offset} decompressed "
+                        f"to {len(raw)} bytes, declared {size}")
+    return np.frombuffer(raw, np.uint8)
+
+
+def _decompress_into(name: str, offset: int, data: bytes, out: np.ndarray) -> None:
+    """Decompress an LZ4 block into `out`, which is exactly its declared size."""
+    out[:] = _decompressed(name, offset, data, out.size)
+
+
+def _copy_when_decoded(decoded: Future[np.ndarray], out: np.ndarray) -> None:
+    """Copy a decompression's result into `out` once it is there (raising its error).
+
+    Runs on the codec pool, queued after `decoded`: a worker has taken
+    `decoded` before this starts, so waiting for it cannot deadlock the pool.
+    """
+    out[:] = decoded.result()
+
+
+MAX_EXPANSION = 128
+"""The most bytes a message may make us hold per byte of chunk data it has sent, beyond
+EXPANSION_ALLOWANCE: both what its chunks decompress to and the memory its arrays take
+are refused or deferred past that (see ArrayAssembler).
+
+LZ4 expands at most ~255x (a run of one byte value). Stacked Atari frames from real
+rollouts (random play through the actor's preprocessing, 8 envs, sent as serde sends
+them: each frame once, then LZ4) expand far less: a whole message of ALE/Pong-v5
+frames, the most compressible game measured, 72-76x (its most compressible 1 MiB chunk
+143x); Breakout 60x (166x); MontezumaRevenge, Venture, Skiing, Tennis 21-28x;
+SpaceInvaders 17x; Freeway 13x."""
+EXPANSION_ALLOWANCE = 16 << 20
+"""Bytes a message may hold beyond MAX_EXPANSION x its data, so a run of very
+compressible chunks (black frames) at the start of a message is never refused."""
+MAX_NAME_CHARS = 256
+"""The longest array name accepted (real ones are under 64 characters)."""
 
 
 @dataclasses.dataclass
 class _Partial:
+    """An array being received, its memory allocated as the bytes arrive.
+
+    Its whole buffer is allocated once the message has sent enough to justify it
+    (ArrayAssembler's budget); until then each chunk's bytes are kept as a piece
+    of their own (the chunk's data, or its decompression in progress), copied
+    into the buffer when it comes. Every byte is copied once either way.
+    """
+
     dtype: np.dtype
     shape: tuple[int, ...]
-    buffer: np.ndarray
-    """The array's raw bytes (uint8), filled chunk by chunk."""
+    nbytes: int
+    pieces: list[tuple[int, int, np.ndarray | Future[np.ndarray]]] = dataclasses.field(
+        default_factory=list)
+    """(offset, size, raw bytes or their decompression) of the chunks before `buffer`."""
+    buffer: np.ndarray | None = None
+    """The array's raw bytes (uint8, `nbytes` long), once allocated."""
     filled: int = 0
 
 
@@ -194,22 +244,40 @@ class _Partial:
 class ArrayAssembler:
     """Rebuilds arrays from chunks, refusing anything malformed or too large.
 
-    Raises WireError naming the array and the problem; nothing is allocated
-    beyond `max_total_bytes`. Compressed chunks decompress on worker threads
-    while the stream goes on; `finish` waits for them (and raises theirs).
+    Raises WireError naming the array and the problem. Nothing is allocated
+    beyond `max_total_bytes`, nor beyond what the chunks received pay for: the
+    bytes the chunks decompress to, and the memory the arrays hold, both stay
+    within MAX_EXPANSION times the chunk data received (+ EXPANSION_ALLOWANCE).
+    A declared size alone allocates nothing: an array's buffer is allocated
+    when that budget covers it (after the first chunk or two of a real
+    message), its bytes kept chunk by chunk until then. Compressed chunks
+    decompress on worker threads while the stream goes on; `finish` waits for
+    them (and raises theirs).
     """
 
     max_total_bytes: int = 2 << 30
     max_arrays: int = 4096
     _partial: dict[str, _Partial] = dataclasses.field(default_factory=dict)
     _done: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
-    _decoding: list[Future[None]] = dataclasses.field(default_factory=list)
+    _decoding: list[Future[Any]] = dataclasses.field(default_factory=list)
     _total: int = 0
+    """Bytes the arrays declared (checked against max_total_bytes)."""
+    _received: int = 0
+    """Bytes of chunk data received (compressed or not)."""
+    _raw: int = 0
+    """Raw bytes those chunks hold once decompressed."""
+    _memory: int = 0
+    """Bytes held: the allocated buffers, and the pieces of arrays without one."""
+
+    def _budget(self) -> int:
+        return MAX_EXPANSION * self._received + EXPANSION_ALLOWANCE
 
     def add(self, chunk: pb.ArrayChunk) -> None:
         name = chunk.name
         if not name:
             raise WireError("array chunk without a name")
+        if len(name) > MAX_NAME_CHARS:
+            raise WireError(f"an array name is longer than {MAX_NAME_CHARS} characters")
         if name in self._done:
             raise WireError(f"array {name!r} sent twice")
         part = self._partial.get(name)
@@ -220,26 +288,61 @@ class ArrayAssembler:
         if chunk.offset != part.filled:
             raise WireError(
                 f"array {name!r}: chunk at offset {chunk.offset}, expected {part.filled}")
-        size = chunk_raw_size(chunk, len(part.buffer) - part.filled)
-        end = part.filled + size
-        target = part.buffer[part.filled : end]
-        if chunk.compression == pb.COMPRESSION_LZ4:
-            self._decoding.append(_codec_pool().submit(_decompress_into, chunk, target))
-        else:
-            target[:] = np.frombuffer(chunk.data, np.uint8)
-        part.filled = end
-        if part.filled == len(part.buffer):
+        data = chunk.data  # read once: each read copies the bytes
+        size = chunk_raw_size(chunk, part.nbytes - part.filled, data)
+        self._received += len(data)
+        self._raw += size
+        if part.buffer is None:
+            self._memory += size
+        if max(self._raw, self._memory) > self._budget():
+            raise WireError(f"array {name!r}: the message's chunks expand to more than "
+                            f"{MAX_EXPANSION} times the bytes it sent")
+        compressed = chunk.compression == pb.COMPRESSION_LZ4
+        start, part.filled = part.filled, part.filled + size
+        if part.buffer is not None:
+            target = part.buffer[start : part.filled]
+            if compressed:
+                self._decoding.append(_codec_pool().submit(
+                    _decompress_into, name, start, data, target))
+            else:
+                target[:] = np.frombuffer(data, np.uint8)
+        elif size:
+            part.pieces.append((start, size, _codec_pool().submit(
+                _decompressed, name, start, data, size) if compressed
+                else np.frombuffer(data, np.uint8)))
+        if part.buffer is None and (part.filled == part.nbytes or self._memory - part.filled
+                                    + part.nbytes <= self._budget()):
+            self._allocate(part)
+        if part.filled == part.nbytes:
+            assert part.buffer is not None
             self._done[name] = part.buffer.view(part.dtype).reshape(part.shape)
             del self._partial[name]
+
+    def _allocate(self, part: _Partial) -> None:
+        """Allocate the array's whole buffer and move the pieces received so far into it."""
+        self._memory += part.nbytes - part.filled
+        buffer = part.buffer = np.empty(part.nbytes, np.uint8)
+        pieces, part.pieces = part.pieces, []
+        for offset, size, piece in pieces:
+            target = buffer[offset : offset + size]
+            if not isinstance(piece, Future):
+                target[:] = piece
+            elif piece.done():
+                target[:] = piece.result()  # raises its WireError
+            else:
+                self._decoding.append(_codec_pool().submit(_copy_when_decoded, piece, target))
 
     def _start(self, chunk: pb.ArrayChunk) -> _Partial:
         name = chunk.name
         if chunk.offset != 0:
             raise WireError(f"array {name!r}: first chunk at offset {chunk.offset}, expected 0")
         if chunk.dtype not in ALLOWED_DTYPES:
-            raise WireError(f"array {name!r}: dtype {chunk.dtype!r} is not allowed on the wire")
+            raise WireError(f"array {name!r}: dtype {chunk.dtype[:16]!r} is not allowed on "
+                            f"the wire")
+        if len(chunk.shape) > MAX_ARRAY_DIMS:
+            raise WireError(f"array {name!r}: more than {MAX_ARRAY_DIMS} dimensions")
         shape = tuple(int(d) for d in chunk.shape)
-        if len(shape) > MAX_ARRAY_DIMS or any(d < 0 for d in shape):
+        if any(d < 0 for d in shape):
             raise WireError(f"array {name!r}: invalid shape {shape}")
         if len(self._done) + len(self._partial) >= self.max_arrays:
             raise WireError(f"more than {self.max_arrays} arrays in one message")
@@ -251,7 +354,7 @@ class ArrayAssembler:
                 f"{self.max_total_bytes}-byte limit"
             )
         self._total += nbytes
-        part = _Partial(dtype=dtype, shape=shape, buffer=np.empty(nbytes, np.uint8))
+        part = _Partial(dtype=dtype, shape=shape, nbytes=nbytes)
         self._partial[name] = part
         return part
 
@@ -260,8 +363,9 @@ class ArrayAssembler:
         for future in decoding:
             future.result()  # raises the first chunk's WireError
         if self._partial:
-            missing = {n: len(p.buffer) - p.filled for n, p in self._partial.items()}
-            raise WireError(f"stream ended with arrays incomplete (bytes missing: {missing})")
+            missing = {n: p.nbytes - p.filled for n, p in list(self._partial.items())[:8]}
+            raise WireError(f"stream ended with {len(self._partial)} arrays incomplete "
+                            f"(bytes missing: {missing})")
         return self._unstack(self._done)
 
     def _unstack(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -314,7 +418,35 @@ def unprefixed(arrays: Mapping[str, np.ndarray], prefix: str) -> dict[str, np.nd
     return {name[len(prefix) :]: a for name, a in arrays.items() if name.startswith(prefix)}
 
 
+def first_non_finite(arrays: Mapping[str, np.ndarray]) -> str | None:
+    """The name of the first floating-point array holding a NaN or an infinity, if any."""
+    for name, array in arrays.items():
+        if np.issubdtype(array.dtype, np.floating) and not np.isfinite(array).all():
+            return name
+    return None
+
+
 # ----------------------------------------------------------------------------- messages
+
+
+MAX_WORKLOAD_JSON = 64 << 10
+"""The longest workload_json accepted (a real one is under 1 kB)."""
+
+
+def workload_from_json(text: str) -> WorkloadConfig:
+    """The WorkloadConfig a request carries; refused if too long or nested too deeply.
+
+    Errors are fixed messages or the config's own (which name the field): no
+    parser text, no request data.
+    """
+    if len(text) > MAX_WORKLOAD_JSON:
+        raise WireError(f"workload_json is longer than {MAX_WORKLOAD_JSON} characters")
+    try:
+        return WorkloadConfig.from_json(text)
+    except RecursionError:
+        raise WireError("workload_json is nested too deeply") from None
+    except ValueError:  # e.g. an integer of more digits than Python converts
+        raise WireError("workload_json holds a value that cannot be read") from None
 
 
 def sample_request_to_proto(task: SampleTask) -> pb.SampleRequest:
@@ -331,7 +463,7 @@ def sample_request_from_proto(request: pb.SampleRequest, max_bytes: int) -> Samp
     if not request.weights.cached:
         weights = assemble(request.weight_arrays, max_bytes)
     return SampleTask(
-        workload=WorkloadConfig.from_json(request.workload_json),
+        workload=workload_from_json(request.workload_json),
         weights_hash=request.weights.hash, weights=weights, seed=request.seed,
         num_envs=request.num_envs, steps_per_env=request.steps_per_env,
     )
@@ -401,7 +533,7 @@ def learn_task_from_stream(stream: Iterator[pb.LearnChunk], max_bytes: int) -> L
     if not header.state.cached and not weights:
         raise WireError("Learn without cached state must send the weights")
     return LearnTask(
-        workload=WorkloadConfig.from_json(header.workload_json),
+        workload=workload_from_json(header.workload_json),
         state_hash=header.state.hash,
         weights=None if header.state.cached else weights,
         optimizer=None if header.state.cached else optimizer,

@@ -9,6 +9,7 @@ import torch
 from torch.distributions import Categorical, Normal, kl_divergence
 
 from minions.config import WorkloadConfig
+from minions.errors import WireError
 from minions.workload.envs import SpaceInfo
 from minions.workload.policy import ActorCritic
 from minions.workload.ppo import make_optimizer
@@ -184,12 +185,12 @@ def test_state_round_trip_reproduces_the_next_update(space: SpaceInfo) -> None:
 
 def test_load_weights_refuses_a_different_policy() -> None:
     weights = weights_to_arrays(make(DISCRETE))
-    with pytest.raises(ValueError, match="log_std"):
+    with pytest.raises(WireError, match=r"1 missing \(e.g. 'log_std'\).*wrong shape"):
         load_weights(make(BOX), weights)
 
 
 def test_load_optimizer_refuses_unknown_state() -> None:
     model = make(DISCRETE)
     opt = make_optimizer(model, WorkloadConfig(hidden_sizes=HIDDEN))
-    with pytest.raises(ValueError, match="nope"):
+    with pytest.raises(WireError, match="1 unexpected"):
         load_optimizer(model, opt, {"nope.weight/exp_avg": np.zeros(3, np.float32)})

@@ -8,9 +8,11 @@ their content hash, so the driver can skip re-sending them.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
-from typing import Any
+from collections.abc import Callable, Hashable, Sequence
+from typing import Any, Generic, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -27,9 +29,17 @@ from minions.protocol import (
     SampleStats,
     SampleTask,
 )
-from minions.serde import state_hash
-from minions.workload.envs import SpaceInfo, describe, make_vector_env, space_info
-from minions.workload.policy import ActorCritic
+from minions.runtime.faults import FaultPlan
+from minions.serde import first_non_finite, state_hash
+from minions.workload.envs import (
+    SpaceInfo,
+    check_env_allowed,
+    describe,
+    limit_env_imports,
+    make_vector_env,
+    space_info,
+)
+from minions.workload.policy import ActorCritic, check_policy_size
 from minions.workload.ppo import make_optimizer, ppo_update
 from minions.workload.rollout import ROLLOUT_KEYS, sample
 from minions.workload.state import (
@@ -41,6 +51,15 @@ from minions.workload.state import (
 
 MAX_ENVS = 4096
 MAX_STEPS_PER_CALL = 50_000_000
+POLICY_CACHE = 4
+"""Policy modules a warm instance keeps (a run uses one)."""
+ENV_CACHE = 2
+"""Vector envs an actor keeps, the least recently used closed first (a run uses one)."""
+SPACE_CACHE = 8
+"""Env descriptions a learner keeps (a run uses one)."""
+
+K = TypeVar("K", bound=Hashable)
+V = TypeVar("V")
 
 
 class CacheMiss(Exception):
@@ -65,22 +84,60 @@ class _HashCache:
             self._items.popitem(last=False)
 
 
+class _LRU(Generic[K, V]):
+    """At most `size` values by key; the least recently used is dropped (and passed
+    to `drop`, to close it) before a new one is made."""
+
+    def __init__(self, size: int, drop: Callable[[V], object] | None = None) -> None:
+        self.size = size
+        self._drop = drop
+        self._items: OrderedDict[K, V] = OrderedDict()
+
+    def get(self, key: K, make: Callable[[], V]) -> V:
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        while len(self._items) >= self.size:
+            _, old = self._items.popitem(last=False)
+            if self._drop is not None:
+                self._drop(old)
+        value = self._items[key] = make()
+        return value
+
+    def values(self) -> list[V]:
+        return list(self._items.values())
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
 class _Policies:
-    """One policy module per (env id, architecture, normalisation)."""
+    """One policy module per (env id, architecture, normalisation), a few at most."""
 
     def __init__(self) -> None:
-        self._by_key: dict[tuple[str, tuple[int, ...], bool], ActorCritic] = {}
+        self._by_key: _LRU[tuple[str, tuple[int, ...], bool], ActorCritic] = _LRU(POLICY_CACHE)
 
     def get(self, cfg: WorkloadConfig, space: SpaceInfo) -> ActorCritic:
-        key = (cfg.env_id, cfg.hidden_sizes, cfg.normalize_obs)
-        if key not in self._by_key:
-            self._by_key[key] = ActorCritic(space, cfg.hidden_sizes, cfg.normalize_obs)
-        return self._by_key[key]
+        check_policy_size(space, cfg.hidden_sizes)  # before anything is built
+        return self._by_key.get((cfg.env_id, cfg.hidden_sizes, cfg.normalize_obs),
+                                lambda: ActorCritic(space, cfg.hidden_sizes, cfg.normalize_obs))
+
+
+def check_statistics(weights: Arrays) -> None:
+    """Refuse observation or return variances below 0 (their square roots scale the
+    inputs and rewards)."""
+    for name in ("obs_var", "ret_var"):
+        if name in weights and (weights[name] < 0).any():
+            raise WireError(f"weights {name!r} must be >= 0")
 
 
 class ActorFunction:
-    def __init__(self) -> None:
-        self._envs: dict[tuple[str, int], tuple[gym.vector.VectorEnv, SpaceInfo]] = {}
+    def __init__(self, env_modules: Sequence[str] = (), env_path: Sequence[str] = ()) -> None:
+        """`env_modules`: the only env modules calls may name, imported from the
+        installed packages or `env_path` (limit_env_imports, for the whole process)."""
+        self._env_modules = limit_env_imports(env_modules, env_path)
+        self._envs: _LRU[tuple[str, int], tuple[gym.vector.VectorEnv, SpaceInfo]] = _LRU(
+            ENV_CACHE, lambda entry: entry[0].close())
         self._weights = _HashCache()
         self._policies = _Policies()
 
@@ -94,7 +151,8 @@ class ActorFunction:
         envs, space = self._vector_env(cfg.env_id, task.num_envs)
         policy = self._policies.get(cfg, space)
         weights = task.weights if task.weights is not None else self._weights.get(task.weights_hash)
-        load_weights(policy, weights)
+        check_statistics(weights)
+        load_weights(policy, weights)  # checks names, shapes, dtypes, finite values first
         if task.weights is not None:
             self._weights.put(task.weights_hash, weights)
         setup = time.perf_counter() - setup_start
@@ -108,19 +166,24 @@ class ActorFunction:
         return SampleResult(rollout.arrays, stats)
 
     def _vector_env(self, env_id: str, n: int) -> tuple[gym.vector.VectorEnv, SpaceInfo]:
-        key = (env_id, n)
-        if key not in self._envs:
+        def make() -> tuple[gym.vector.VectorEnv, SpaceInfo]:
+            check_env_allowed(env_id, self._env_modules)
             envs = make_vector_env(env_id, n)
-            self._envs[key] = (envs, space_info(envs.envs[0], env_id))
-        return self._envs[key]
+            return envs, space_info(envs.envs[0], env_id)
+
+        return self._envs.get((env_id, n), make)
 
     def close(self) -> None:
         for envs, _ in self._envs.values():
             envs.close()
 
 
+BATCH_FLOATS = ("logp", "values", "rewards", "bootstrap", "last_values")
+
+
 def check_batch(batch: Arrays) -> None:
-    """Refuse a batch whose arrays are missing or disagree in shape."""
+    """Refuse a batch whose arrays are missing, disagree in shape, are of the wrong
+    kind or hold NaN or inf."""
     missing = [k for k in ROLLOUT_KEYS if k not in batch]
     if missing:
         raise WireError(f"Learn batch lacks arrays {missing}")
@@ -132,24 +195,56 @@ def check_batch(batch: Arrays) -> None:
             raise WireError(f"batch/{key} is shaped {batch[key].shape}, expected {steps_envs}+...")
     if batch["last_values"].shape != steps_envs[1:]:
         raise WireError(f"batch/last_values must be shaped ({steps_envs[1]},)")
-    for key in ("logp", "values", "rewards", "bootstrap", "last_values"):
+    for key in BATCH_FLOATS:
         if not np.issubdtype(batch[key].dtype, np.floating):
             raise WireError(f"batch/{key} must be floating point, got {batch[key].dtype}")
     if not (np.issubdtype(batch["obs"].dtype, np.floating) or batch["obs"].dtype == np.uint8):
         raise WireError(f"batch/obs must be floating point or uint8 frames, "
                         f"got {batch['obs'].dtype}")
+    if batch["dones"].dtype != np.bool_:
+        raise WireError(f"batch/dones must be bool, got {batch['dones'].dtype}")
+    for key in ("obs", *BATCH_FLOATS):
+        if np.issubdtype(batch[key].dtype, np.floating) and not np.isfinite(batch[key]).all():
+            raise WireError(f"batch/{key} holds NaN or inf")
+
+
+def check_actions(actions: np.ndarray, space: SpaceInfo) -> None:
+    """Refuse actions this env could not have taken: Discrete ones integers in 0..n-1
+    shaped (steps, envs), Box ones finite floats shaped (steps, envs, action_dim)."""
+    if space.discrete:
+        n = space.action_dim
+        if actions.ndim != 2 or not np.issubdtype(actions.dtype, np.integer):
+            raise WireError(f"batch/actions must be integers shaped (steps, envs) for this "
+                            f"env's {n} discrete actions")
+        if actions.size and (actions.min() < 0 or actions.max() >= n):
+            raise WireError(f"batch/actions must be in 0..{n - 1} (this env has {n} actions)")
+        return
+    if actions.ndim != 3 or actions.shape[2] != space.action_dim \
+            or not np.issubdtype(actions.dtype, np.floating):
+        raise WireError(f"batch/actions must be floating point shaped (steps, envs, "
+                        f"{space.action_dim}) for this env's Box actions")
+    if not np.isfinite(actions).all():
+        raise WireError("batch/actions holds NaN or inf")
 
 
 class LearnerFunction:
-    def __init__(self) -> None:
+    def __init__(self, env_modules: Sequence[str] = (), env_path: Sequence[str] = (),
+                 faults: FaultPlan | None = None) -> None:
+        """As ActorFunction's. `faults`: the injected faults it suffers (the runtime's
+        plan; none by default)."""
+        self._env_modules = limit_env_imports(env_modules, env_path)
         self._states = _HashCache()
-        self._spaces: dict[str, SpaceInfo] = {}
+        self._spaces: _LRU[str, SpaceInfo] = _LRU(SPACE_CACHE)
         self._policies = _Policies()
+        self._faults = faults if faults is not None else FaultPlan()
 
     def learn(self, task: LearnTask, receive_seconds: float = 0.0) -> LearnResult:
+        if not (math.isfinite(task.kl_coef) and task.kl_coef >= 0):
+            raise WireError("kl_coef must be a finite number >= 0")
         check_batch(task.batch)
         cfg = task.workload
         space = self._space(cfg.env_id)
+        check_actions(task.batch["actions"], space)
         obs_shape = task.batch["obs"].shape[2:]
         if obs_shape != space.obs_shape:
             raise WireError(f"batch/obs has observations {obs_shape}, env has {space.obs_shape}")
@@ -161,12 +256,16 @@ class LearnerFunction:
             weights, opt_state = self._states.get(task.state_hash)
         else:
             weights, opt_state = task.weights, task.optimizer or {}
-        load_weights(model, weights)
+        check_statistics(weights)
+        load_weights(model, weights)  # checks names, shapes, dtypes, finite values first
         optimizer = make_optimizer(model, cfg)
-        load_optimizer(model, optimizer, opt_state)
+        load_optimizer(model, optimizer, opt_state)  # likewise
         update = ppo_update(model, optimizer, task.batch, cfg, task.kl_coef, task.seed)
         new_weights = weights_to_arrays(model)
         new_opt = optimizer_to_arrays(model, optimizer)
+        if first_non_finite(new_weights) or first_non_finite(new_opt):
+            raise WireError("the update produced NaN or inf weights (the batch or the state "
+                            "made it diverge); nothing was kept")
         new_hash = state_hash(new_weights, new_opt)
         self._states.put(new_hash, (new_weights, new_opt))
         stats = LearnStats(
@@ -176,12 +275,17 @@ class LearnerFunction:
             kl_coef=update.kl_coef, receive_seconds=receive_seconds,
             learn_seconds=update.learn_seconds, samples=update.samples,
         )
+        if self._faults.poisons_learn():  # injected: a reply whose weights went bad
+            new_weights = {k: np.full_like(v, np.nan) if np.issubdtype(v.dtype, np.floating)
+                           else v for k, v in new_weights.items()}
         return LearnResult(new_hash, new_weights, new_opt, stats)
 
     def _space(self, env_id: str) -> SpaceInfo:
-        if env_id not in self._spaces:
-            self._spaces[env_id] = describe(env_id)
-        return self._spaces[env_id]
+        def make() -> SpaceInfo:
+            check_env_allowed(env_id, self._env_modules)
+            return describe(env_id)
+
+        return self._spaces.get(env_id, make)
 
 
 def warm_up(role: str) -> None:

@@ -12,12 +12,14 @@ out for the two action kinds.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import torch
 from torch import nn
 
+from minions.config import MAX_POLICY_PARAMS
 from minions.errors import WorkloadError
 from minions.workload.envs import SpaceInfo
 
@@ -67,6 +69,44 @@ def cnn(obs_shape: tuple[int, ...], outputs: int, out_gain: float) -> nn.Sequent
     return nn.Sequential(*layers)
 
 
+def _mlp_size(inputs: int, hidden: tuple[int, ...], outputs: int) -> int:
+    widths = (inputs, *hidden, outputs)
+    return sum(a * b + b for a, b in itertools.pairwise(widths))
+
+
+def _cnn_size(obs_shape: tuple[int, ...], outputs: int) -> int:
+    channels, (h, w) = (obs_shape[0] if len(obs_shape) == 3 else 1), obs_shape[-2:]
+    size = 0
+    for out_channels, kernel, stride in CNN_FILTERS:
+        size += channels * out_channels * kernel * kernel + out_channels
+        h, w, channels = -(-h // stride), -(-w // stride), out_channels
+    return size + channels * CNN_FEATURES * h * w + CNN_FEATURES + CNN_FEATURES * outputs + outputs
+
+
+def policy_size(space: SpaceInfo, hidden: tuple[int, ...]) -> int:
+    """How many values ActorCritic(space, hidden) holds (parameters and statistics
+    buffers, all that travels as its weights), computed without building it."""
+    if space.image:
+        size = _cnn_size(space.obs_shape, space.action_dim) + _cnn_size(space.obs_shape, 1)
+        obs_dim = 1
+    else:
+        obs_dim = math.prod(space.obs_shape)
+        size = _mlp_size(obs_dim, hidden, space.action_dim) + _mlp_size(obs_dim, hidden, 1)
+    log_std = 0 if space.discrete else space.action_dim
+    return size + log_std + 2 * obs_dim + 1
+
+
+def check_policy_size(space: SpaceInfo, hidden: tuple[int, ...]) -> None:
+    """Refuse, before anything is built, a policy over MAX_POLICY_PARAMS values."""
+    size = policy_size(space, hidden)
+    if size > MAX_POLICY_PARAMS:
+        kind = "CNN" if space.image else f"hidden_sizes {','.join(map(str, hidden))}"
+        raise WorkloadError(
+            f"the policy for observations {space.obs_shape} ({kind}) would hold {size:,} "
+            f"values, more than the {MAX_POLICY_PARAMS:,} a policy may hold; use narrower "
+            f"hidden_sizes (or smaller frames)")
+
+
 class _ScaleFrames(nn.Module):
     """uint8 frames -> float in [0, 1], with a channel axis for (H, W) frames."""
 
@@ -105,6 +145,7 @@ class ActorCritic(nn.Module):
 
     def __init__(self, space: SpaceInfo, hidden: tuple[int, ...],
                  normalize_obs: bool = False, log_std_init: float = 0.0) -> None:
+        check_policy_size(space, hidden)
         super().__init__()
         self.discrete = space.discrete
         self.action_dim = space.action_dim
