@@ -9,7 +9,7 @@ import sys
 
 from minions.errors import ConfigError
 from minions.runtime.server import serve
-from minions.runtime.settings import RuntimeSettings
+from minions.runtime.settings import SECRET_VARIABLES, RuntimeSettings, read_secrets
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -19,10 +19,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        settings = RuntimeSettings.from_env()
+        settings = RuntimeSettings.from_env({**os.environ, **read_secrets(os.environ)})
     except ConfigError as exc:
         print(f"minions runtime: {exc}", file=sys.stderr)
         return 2
+    finally:
+        for name in SECRET_VARIABLES:
+            os.environ.pop(name, None)
     if args.instance_id and not settings.instance_id:
         settings = RuntimeSettings(**{**settings.__dict__, "instance_id": args.instance_id})
     reason = serve(settings)

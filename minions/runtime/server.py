@@ -1,8 +1,10 @@
-"""The gRPC server of the function runtime: auth, limits, health, self-shutdown."""
+"""The gRPC server of the function runtime: the servicer, limits, health, self-shutdown.
+
+The token check and the per-call bounds are in `minions.runtime.guard`.
+"""
 
 from __future__ import annotations
 
-import hmac
 import logging
 import os
 import signal
@@ -10,7 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent import futures
-from typing import Any, NoReturn
+from typing import NoReturn
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -25,109 +27,33 @@ from minions.runtime.functions import (
     set_threads,
     warm_up,
 )
+from minions.runtime.guard import TOKEN_HEADER as TOKEN_HEADER  # re-exported for clients
+from minions.runtime.guard import Activity, CallWatch, TokenInterceptor
 from minions.runtime.settings import RuntimeSettings
 from minions.v1 import function_pb2 as pb
 from minions.v1 import function_pb2_grpc as pb_grpc
 
 log = logging.getLogger("minions.runtime")
 
-TOKEN_HEADER = "authorization"
 SERVICE_NAME = "minions.v1.Function"
 
 
-class Activity:
-    """When the last call ended and how many are running: the idle clock."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self.in_flight = 0
-        self.last = time.monotonic()
-
-    def begin(self) -> None:
-        with self._lock:
-            self.in_flight += 1
-            self.last = time.monotonic()
-
-    def end(self) -> None:
-        with self._lock:
-            self.in_flight -= 1
-            self.last = time.monotonic()
-
-    def idle_for(self) -> float:
-        with self._lock:
-            return 0.0 if self.in_flight else time.monotonic() - self.last
-
-
-class TokenInterceptor(grpc.ServerInterceptor):
-    """Refuse, with UNAUTHENTICATED, every call that does not carry the run's token."""
-
-    def __init__(self, token: str, activity: Activity) -> None:
-        self._expected = f"Bearer {token}".encode()
-        self._activity = activity
-
-    def intercept_service(self, continuation: Callable[[Any], Any], details: Any) -> Any:
-        handler = continuation(details)
-        if handler is None:
-            return None
-        presented = dict(details.invocation_metadata or ()).get(TOKEN_HEADER, "")
-        if isinstance(presented, str):
-            presented = presented.encode()
-        if hmac.compare_digest(presented, self._expected):
-            return _track(handler, self._activity)
-        return _refusal(handler)
-
-
-def _refusal(handler: Any) -> Any:
-    def abort(_request: Any, context: grpc.ServicerContext) -> None:
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong run token")
-
-    if handler.request_streaming and handler.response_streaming:
-        return grpc.stream_stream_rpc_method_handler(abort)
-    if handler.request_streaming:
-        return grpc.stream_unary_rpc_method_handler(abort)
-    if handler.response_streaming:
-        return grpc.unary_stream_rpc_method_handler(abort)
-    return grpc.unary_unary_rpc_method_handler(abort)
-
-
-def _track(handler: Any, activity: Activity) -> Any:
-    """Wrap a handler so the idle clock sees the call, streaming ones included."""
-    kinds = {
-        (False, False): ("unary_unary", grpc.unary_unary_rpc_method_handler),
-        (False, True): ("unary_stream", grpc.unary_stream_rpc_method_handler),
-        (True, False): ("stream_unary", grpc.stream_unary_rpc_method_handler),
-        (True, True): ("stream_stream", grpc.stream_stream_rpc_method_handler),
-    }
-    attr, make = kinds[(handler.request_streaming, handler.response_streaming)]
-    inner = getattr(handler, attr)
-
-    if handler.response_streaming:
-        def wrapped_stream(request: Any, context: Any) -> Iterator[Any]:
-            activity.begin()
-            try:
-                yield from inner(request, context)
-            finally:
-                activity.end()
-        wrapped: Callable[..., Any] = wrapped_stream
-    else:
-        def wrapped_unary(request: Any, context: Any) -> Any:
-            activity.begin()
-            try:
-                return inner(request, context)
-            finally:
-                activity.end()
-        wrapped = wrapped_unary
-    return make(wrapped, request_deserializer=handler.request_deserializer,
-                response_serializer=handler.response_serializer)
+INTERNAL_MESSAGE = "internal error in the function; its log has the details"
 
 
 def _abort_for(context: grpc.ServicerContext, exc: BaseException) -> NoReturn:
+    """Answer a failed call: our own errors say what was wrong (their messages are
+    written by us and echo no request data); anything else is a fixed message,
+    with the traceback in the function's log only."""
     if isinstance(exc, CacheMiss):
         context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(exc))
-    if isinstance(exc, WireError | ConfigError | WorkloadError | ValueError):
+    if isinstance(exc, WireError | ConfigError | WorkloadError):
         context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+    if isinstance(exc, ValueError | TypeError | KeyError | IndexError | RecursionError):
+        log.warning("refused a malformed request", exc_info=exc)
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, "malformed request")
     log.exception("call failed")
-    context.abort(grpc.StatusCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+    context.abort(grpc.StatusCode.INTERNAL, INTERNAL_MESSAGE)
     raise AssertionError("context.abort returned")  # it always raises
 
 
@@ -137,9 +63,12 @@ class FunctionServicer(pb_grpc.FunctionServicer):
         self.settings = settings
         self.faults = faults or FaultPlan()
         self._on_shutdown = on_shutdown
-        self._actor = ActorFunction()
-        self._learner = LearnerFunction()
+        self._actor = ActorFunction(settings.env_modules, settings.env_path)
+        self._learner = LearnerFunction(settings.env_modules, settings.env_path, self.faults)
         self._lock = threading.Lock()  # one computation at a time: a function owns its CPUs
+        self._receiving = threading.Lock()
+        """Held while a Learn stream is received: one at a time, so no caller can make
+        a learner buffer several batches at once."""
 
     def _serves(self, role: str, context: grpc.ServicerContext) -> None:
         if self.settings.role not in (role, "any"):
@@ -178,9 +107,16 @@ class FunctionServicer(pb_grpc.FunctionServicer):
     def Learn(self, request_iterator: Iterator[pb.LearnChunk], context: grpc.ServicerContext
               ) -> pb.LearnReply:
         self._serves("learner", context)
+        if not self._receiving.acquire(blocking=False):
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                          "this learner is already receiving a Learn stream")
         try:
             start = time.perf_counter()
-            task = serde.learn_task_from_stream(request_iterator, self.settings.max_batch_bytes)
+            try:
+                task = serde.learn_task_from_stream(request_iterator,
+                                                    self.settings.max_batch_bytes)
+            finally:
+                self._receiving.release()
             received = time.perf_counter() - start
             fault = self.faults.draw_call("learner")
             if fault == "hang":
@@ -204,6 +140,30 @@ class FunctionServicer(pb_grpc.FunctionServicer):
         return pb.ShutdownReply()
 
 
+MAX_CONNECTION_IDLE_S = 120.0
+"""A connection with no call for this long is closed (the driver's channel reconnects)."""
+MAX_CONNECTION_AGE_S = 1800.0
+"""Every connection is closed after this long, once its calls are done (the grace)."""
+KEEPALIVE_S, KEEPALIVE_TIMEOUT_S = 60.0, 20.0
+"""The server pings a quiet connection this often, and drops it if no answer comes."""
+
+
+def server_options(settings: RuntimeSettings) -> list[tuple[str, int]]:
+    """gRPC server options: message limits, and bounds on what a connection may hold."""
+    ms = 1000
+    return [
+        ("grpc.max_receive_message_length", settings.max_message_bytes),
+        ("grpc.max_send_message_length", settings.max_reply_bytes),
+        ("grpc.so_reuseport", 0),
+        ("grpc.max_concurrent_streams", settings.workers * 4),
+        ("grpc.max_connection_idle_ms", int(MAX_CONNECTION_IDLE_S * ms)),
+        ("grpc.max_connection_age_ms", int(MAX_CONNECTION_AGE_S * ms)),
+        ("grpc.max_connection_age_grace_ms", int((settings.call_timeout_s + 10.0) * ms)),
+        ("grpc.keepalive_time_ms", int(KEEPALIVE_S * ms)),
+        ("grpc.keepalive_timeout_ms", int(KEEPALIVE_TIMEOUT_S * ms)),
+    ]
+
+
 class Runtime:
     """A running server plus its watchdog; `wait()` returns the reason it stopped."""
 
@@ -216,15 +176,12 @@ class Runtime:
         faults.at_start()
         set_threads(settings.threads)
         warm_up(settings.role)
+        self.watch = CallWatch(settings.call_timeout_s, settings.stream_idle_s,
+                               max_calls=settings.workers * 4)
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=settings.workers),
-            interceptors=[TokenInterceptor(settings.token, self.activity)],
-            options=[
-                ("grpc.max_receive_message_length", settings.max_message_bytes),
-                ("grpc.max_send_message_length", settings.max_reply_bytes),
-                ("grpc.so_reuseport", 0),
-            ],
-            maximum_concurrent_rpcs=settings.workers * 4,
+            interceptors=[TokenInterceptor(settings.token, self.activity, self.watch)],
+            options=server_options(settings),
         )
         pb_grpc.add_FunctionServicer_to_server(FunctionServicer(settings, self.stop, faults),
                                                self.server)
@@ -250,6 +207,9 @@ class Runtime:
             with open(tmp, "w") as fh:
                 fh.write(str(self.port))
             os.replace(tmp, self.settings.port_file)
+        if self.settings.port_fd >= 0:  # the local backend's pipe: no file anyone could plant
+            with os.fdopen(self.settings.port_fd, "w") as pipe:
+                pipe.write(f"{self.port}\n")
         log.info("serving %s on %s:%d", self.settings.role, self.settings.host, self.port)
         threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
 
@@ -268,6 +228,7 @@ class Runtime:
         self._stopped.set()
         log.info("stopping: %s", reason)
         self.health.enter_graceful_shutdown()
+        self.watch.stop()
         threading.Thread(target=self.server.stop, args=(2.0,), daemon=True).start()
 
     def wait(self) -> str:
