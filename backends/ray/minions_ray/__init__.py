@@ -1,0 +1,1 @@
+"""minions backend: functions as Ray actors."""
