@@ -18,8 +18,10 @@ $(STAMP): $(BIN)/python pyproject.toml backends/local/pyproject.toml
 	touch $@
 
 # The cloud backends and their emulators' test dependencies: tests run all of them.
-$(STAMP)-dev: $(STAMP) backends/azure/pyproject.toml backends/aws/pyproject.toml
-	$(BIN)/pip install -q -e '.[dev]' -e 'backends/azure[test]' -e 'backends/aws[test]'
+$(STAMP)-dev: $(STAMP) backends/azure/pyproject.toml backends/aws/pyproject.toml \
+		backends/ray/pyproject.toml
+	$(BIN)/pip install -q -e '.[dev]' -e 'backends/azure[test]' -e 'backends/aws[test]' \
+		-e 'backends/ray[test]'
 	touch $@
 
 setup: $(STAMP)

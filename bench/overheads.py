@@ -5,7 +5,7 @@ subprocesses (`python -m minions.runtime`), calls go over real gRPC on
 127.0.0.1 with the run's token. Each part prints our figure beside a
 reference figure (the numbers we compare against; see bench/README.md).
 
-  a. cold start: LocalBackend.launch() of one actor until wait_ready()
+  a. cold start: LocalBackend.place() of one actor until the core's wait_ready()
      returns (process start, imports, port bind, first SERVING health
      check); repeated --cold-repeats times, median and p90. For scale, the
      same table shows a bare `python -c "import torch, gymnasium"`.
@@ -77,12 +77,14 @@ from _common import busy_note, fmt_seconds, machine, summarize, table, write_jso
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from minions import serde
-from minions.backend import BackendContext, Instance, LaunchSpec, Resources
-from minions.client import FunctionClient, channel_options
+from minions.backend import BackendContext, LaunchSpec, Resources
+from minions.client import FunctionClient
 from minions.config import WorkloadConfig, load_config
+from minions.placement import Credentials, Ready, wait_ready
 from minions.protocol import LearnTask, SampleTask
-from minions.runtime.server import SERVICE_NAME, TOKEN_HEADER
+from minions.runtime.settings import RuntimeSettings
 from minions.v1 import function_pb2 as pb
+from minions.wire import SERVICE_NAME, TOKEN_HEADER, channel_options
 from minions_local.backend import LocalBackend
 
 REFERENCE = {
@@ -111,28 +113,34 @@ class Instances:
     def __init__(self, runs_root: Path) -> None:
         self.token = secrets.token_urlsafe(32)
         self.run_id = f"bench-{secrets.token_hex(3)}"
-        self.backend = LocalBackend(BackendContext(runs_root=runs_root, token=self.token))
-        self.live: list[Instance] = []
+        self.backend = LocalBackend(BackendContext(runs_root=runs_root, run_id=self.run_id))
+        self.live: list[Ready] = []
 
     def spec(self, role: str, vcpus: float = 1.0) -> LaunchSpec:
+        settings = RuntimeSettings(token=self.token, run_id=self.run_id, role=role,
+                                   idle_limit_s=600.0, max_lifetime_s=1800.0)
         return LaunchSpec(
             run_id=self.run_id, role=role, resources=Resources(vcpus, 1.5),
-            environment={"MINIONS_IDLE_LIMIT_S": "600", "MINIONS_MAX_LIFETIME_S": "1800"},
-            secrets={"MINIONS_TOKEN": self.token}, expires_at=time.time() + 1800,
+            environment=settings.to_env(), secrets=settings.secrets(),
+            expires_at=time.time() + 1800,
         )
 
-    def start(self, role: str, vcpus: float = 1.0) -> tuple[Instance, float, float]:
-        """Launch one instance and wait until it serves: (instance, launch s, to-ready s)."""
+    def start(self, role: str, vcpus: float = 1.0) -> tuple[Ready, float, float]:
+        """Place one instance and wait until it serves, as the core does:
+        (instance, place s, to-ready s)."""
         t0 = time.perf_counter()
-        [instance] = self.backend.launch([self.spec(role, vcpus)])
-        self.live.append(instance)
+        handles = self.backend.place([self.spec(role, vcpus)])
         t1 = time.perf_counter()
-        self.backend.wait_ready(instance, 120.0)
+        [result] = wait_ready(self.backend, handles, 120.0, Credentials(self.token))
         t2 = time.perf_counter()
-        return instance, t1 - t0, t2 - t0
+        if not isinstance(result, Ready):
+            self.backend.stop(handles)
+            raise result
+        self.live.append(result)
+        return result, t1 - t0, t2 - t0
 
-    def stop(self, instance: Instance) -> None:
-        self.backend.terminate([instance])
+    def stop(self, instance: Ready) -> None:
+        self.backend.stop([instance.handle])
         self.live = [i for i in self.live if i.instance_id != instance.instance_id]
 
     def __enter__(self) -> Instances:
@@ -140,7 +148,7 @@ class Instances:
 
     def __exit__(self, *exc: object) -> None:
         if self.live:
-            self.backend.terminate(self.live)
+            self.backend.stop([i.handle for i in self.live])
         self.live = []
 
 
@@ -172,10 +180,10 @@ def bench_cold(runs_root: Path, repeats: int) -> dict[str, Any]:
     out = {"launch_to_ready_s": summarize(ready), "launch_call_s": summarize(launch),
            "bare_import_torch_gymnasium_s": summarize(imports),
            "reference_s": REFERENCE["cold_start_s"]}
-    print(table("a. cold start of one actor (LocalBackend.launch -> wait_ready)", HEADER, [
-        row("launch() -> wait_ready() returns", out["launch_to_ready_s"],
+    print(table("a. cold start of one actor (LocalBackend.place -> wait_ready)", HEADER, [
+        row("place() -> wait_ready() returns", out["launch_to_ready_s"],
             REFERENCE["cold_start_s"]),
-        row("  of which launch() (Popen)", out["launch_call_s"]),
+        row("  of which place() (Popen)", out["launch_call_s"]),
         row("python -c 'import torch, gymnasium' (to exit)", out["bare_import_torch_gymnasium_s"],
             REFERENCE["cold_start_s"]),
     ]))

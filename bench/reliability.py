@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from minions.backend import BackendContext
 from minions.billing import read_ledger
-from minions.testing.backend_contract import contract_spec, contract_token
+from minions.testing.backend_contract import contract_spec, contract_token, start
 from minions.testing.fuzzing import METHODS, learn_chunks, raw_call, sample_requests
 from minions.testing.kill_resume import deploy, final_state, resume, start_and_kill
 from minions_local import LocalBackend
@@ -141,14 +141,12 @@ def fuzz(messages: int, unauthenticated: int) -> None:
     """Malformed and hostile messages, and calls without the token."""
     token = contract_token()
     with tempfile.TemporaryDirectory() as tmp:
-        backend = LocalBackend(BackendContext(runs_root=Path(tmp), run_id="fuzz", token=token))
-        [instance] = backend.launch([contract_spec(backend, role="any")])
+        backend = LocalBackend(BackendContext(runs_root=Path(tmp), run_id="fuzz"))
+        [instance] = start(backend, [contract_spec(backend, role="any")])
         try:
-            instance = backend.wait_ready(instance, 60.0)
-            assert instance.address
             auth = (("authorization", f"Bearer {token}"),)
             codes: dict[str, int] = {}
-            start = time.monotonic()
+            began = time.monotonic()
             with grpc.insecure_channel(instance.address) as channel:
                 rng = random.Random(3)
 
@@ -175,9 +173,9 @@ def fuzz(messages: int, unauthenticated: int) -> None:
                               "runtime_errors": codes.get("INTERNAL", 0) + codes.get("UNKNOWN", 0),
                               "unauthenticated_calls": unauthenticated,
                               "unauthenticated_refused": refused, "still_serving": True,
-                              "seconds": round(time.monotonic() - start, 1)}, indent=2))
+                              "seconds": round(time.monotonic() - began, 1)}, indent=2))
         finally:
-            backend.terminate([instance])
+            backend.stop([instance.handle])
 
 
 @main.command(name="all")

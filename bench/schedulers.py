@@ -88,9 +88,8 @@ def config_for(args: argparse.Namespace, scheduler: str, seed: int, model: Path 
     for key in ("launch_timeout_s", "call_timeout_s"):
         if getattr(args, key) is not None:
             run[key] = getattr(args, key)
-    if name == "minions":
-        run["scheduler_model"] = str(model)
-    return load_config(None, run, {"env_id": args.env})
+    options = {"model": str(model)} if name == "minions" else {}
+    return load_config(None, run, {"env_id": args.env}, options)
 
 
 def real_run(config: Config) -> RunResult:
@@ -184,8 +183,10 @@ def main() -> int:
     env = SimEnv(workload, SimSettings(max_actors=args.max_actors, max_rounds=args.max_rounds,
                                        budget=args.budget, beta=args.beta))
     for name in schedulers:
-        first = config_for(args, name, seeds[0], model, runs_root).run
-        sims = [simulate(env, load_scheduler(first.scheduler, first, env.target), 50_000 + i)
+        first_config = config_for(args, name, seeds[0], model, runs_root)
+        first = first_config.run
+        sims = [simulate(env, load_scheduler(first.scheduler, first, env.target,
+                                             first_config.scheduler_options), 50_000 + i)
                 for i in range(args.sim_seeds)]
         predicted[name] = {
             "time_mean": mean_std([s.time for s in sims])[0],

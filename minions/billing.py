@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from minions import jsonl
-from minions.backend import Instance, PriceSheet, Resources
+from minions.backend import Handle, PriceSheet, Resources
 
 
 @dataclass
@@ -56,7 +56,7 @@ class Ledger:
     def open_path(self) -> Path | None:
         return None if self.path is None else self.path.with_name(self.path.stem + "-open.jsonl")
 
-    def opened(self, instance: Instance) -> None:
+    def opened(self, instance: Handle) -> None:
         with self._lock:
             self.lives[instance.instance_id] = InstanceLife(
                 instance.instance_id, instance.role, instance.resources, instance.requested_at)

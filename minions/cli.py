@@ -13,10 +13,16 @@ from typing import Any
 import click
 
 from minions import plugins
-from minions.backend import Backend, BackendContext
-from minions.config import RunConfig, WorkloadConfig, fields_of, load_config
-from minions.errors import MinionsError
+from minions.config import (
+    LEGACY_SCHEDULER_FIELDS,
+    RunConfig,
+    WorkloadConfig,
+    fields_of,
+    load_config,
+)
+from minions.errors import ConfigError, MinionsError
 from minions.scheduling.cli import scheduler
+from minions.scheduling.options import BUILTIN_OPTIONS
 
 F = Callable[..., Any]
 
@@ -42,14 +48,46 @@ def _options_from(cls: type) -> Callable[[F], F]:
     return decorate
 
 
+def _scheduler_flags(func: F) -> F:
+    """--scheduler-option KEY=VALUE, and the built-in schedulers' flags of config
+    version 1 (--adapt-window, ...) as aliases of their keys in [scheduler.NAME]."""
+    for old, (key, names) in reversed(LEGACY_SCHEDULER_FIELDS.items()):
+        f = next(f for f in fields_of(BUILTIN_OPTIONS[names[0]]) if f.name == key)
+        flag, dest = old.replace("_", "-"), f"SchedulerAlias__{old}"
+        help_text = (f"{'/'.join(names)}: {f.metadata['help']}; sets `{key}` of "
+                     f"{', '.join(f'[scheduler.{n}]' for n in names)} "
+                     f"[default: {_show(f.default)}]")
+        if f.type in ("bool", bool):
+            func = click.option(f"--{flag}/--no-{flag}", dest, default=None,
+                                help=help_text)(func)
+        else:
+            func = click.option(f"--{flag}", dest, default=None, metavar="VALUE",
+                                help=help_text)(func)
+    return click.option(
+        "--scheduler-option", "scheduler_option", multiple=True, metavar="KEY=VALUE",
+        help="an option of the chosen scheduler: sets KEY of its [scheduler.NAME] table, "
+             "over --config and the flags below (repeatable; see docs/schedulers.md)")(func)
+
+
+def _key_values(items: tuple[str, ...]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError("--scheduler-option", f"{item!r} is not KEY=VALUE",
+                              "give e.g. --scheduler-option window=5")
+        out[key.strip()] = value.strip()
+    return out
+
+
 def _show(value: Any) -> str:
     if isinstance(value, tuple):
         return ",".join(str(v) for v in value)
     return str(value)
 
 
-def _split(kwargs: dict[str, Any], cls: type) -> dict[str, Any]:
-    prefix = f"{cls.__name__}__"
+def _split(kwargs: dict[str, Any], cls: type | str) -> dict[str, Any]:
+    prefix = f"{cls if isinstance(cls, str) else cls.__name__}__"
     return {k[len(prefix):]: v for k, v in kwargs.items() if k.startswith(prefix) and v is not None}
 
 
@@ -74,13 +112,16 @@ def _sigterm_as_interrupt() -> None:
 
 @main.command()
 @click.option("--config", "config_file", type=click.Path(path_type=Path), default=None,
-              help="TOML file with [run], [workload] and [backend.NAME] tables")
+              help="TOML file with [run], [workload], [backend.NAME] and [scheduler.NAME] "
+                   "tables")
 @click.option("--resume", "resume_dir", type=click.Path(path_type=Path), default=None,
               metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint "
               "(its config.json is used; [run] flags given here override it)")
 @_options_from(RunConfig)
+@_scheduler_flags
 @_options_from(WorkloadConfig)
-def deploy(config_file: Path | None, resume_dir: Path | None, **kwargs: Any) -> None:
+def deploy(config_file: Path | None, resume_dir: Path | None,
+           scheduler_option: tuple[str, ...], **kwargs: Any) -> None:
     """Train a policy: actors sample, a learner updates, round after round.
 
     Exit code 0 only when the target reward is reached.
@@ -91,14 +132,16 @@ def deploy(config_file: Path | None, resume_dir: Path | None, **kwargs: Any) -> 
         from minions.trainer import Trainer
 
         run_flags, workload_flags = _split(kwargs, RunConfig), _split(kwargs, WorkloadConfig)
+        run_flags.update(_split(kwargs, "SchedulerAlias"))  # load_config maps them
+        scheduler_flags = _key_values(scheduler_option)
         if resume_dir is not None:
-            if config_file is not None or workload_flags:
+            if config_file is not None or workload_flags or scheduler_flags:
                 raise MinionsError("--resume continues a run with its own config.json; drop "
-                                   "--config and the workload flags")
+                                   "--config, --scheduler-option and the workload flags")
             trainer = Trainer.resume(resume_dir, run_flags)
             config = trainer.config
         else:
-            config = load_config(config_file, run_flags, workload_flags)
+            config = load_config(config_file, run_flags, workload_flags, scheduler_flags)
             trainer = Trainer(config)
         _sigterm_as_interrupt()
         display = RunDisplay(config.run.max_rounds, trainer.target, enabled=config.run.progress)
@@ -154,10 +197,10 @@ def doctor(backend: str, config_file: Path | None) -> None:
     Exit code 0 only when every check passes; each failure says what to fix.
     """
     try:
+        from minions.backend_tables import open_backend
+
         config = load_config(config_file, {"backend": backend}, {})
-        cls = plugins.load(plugins.BACKENDS, backend, Backend)
-        be = cls(BackendContext(runs_root=Path(config.run.runs_root),
-                                options=config.backend_options))
+        be = open_backend(backend, config.backend_options, Path(config.run.runs_root)).backend
         try:
             checks = be.doctor()
         finally:
@@ -186,21 +229,21 @@ def doctor(backend: str, config_file: Path | None) -> None:
 def gc(backend: str, config_file: Path | None, run_id: str | None, all_runs: bool,
        runs_root: str | None, dry_run: bool) -> None:
     """Find and remove leftover instances (after a crash, or any time)."""
-    from minions.trainer import open_backend
+    from minions.backend_tables import open_backend
 
     if not run_id and not all_runs:
         _fail(MinionsError("say which instances: --run RUN_ID, or --all for every run"))
     try:
         config = load_config(config_file, {"backend": backend}, {})
         root = Path(runs_root or config.run.runs_root)
-        be = open_backend(backend, BackendContext(runs_root=root,
-                                                  options=config.backend_options))
-        leftovers = be.list_instances(run_id)
-        for inst in leftovers:
-            click.echo(f"{'would remove' if dry_run else 'removing'} {inst.instance_id} "
-                       f"(run {inst.run_id}, {inst.role}, {inst.state})")
+        be = open_backend(backend, config.backend_options, root).backend
+        leftovers = be.find(run_id)
+        states = be.observe(leftovers) if leftovers else []
+        for handle, seen in zip(leftovers, states, strict=True):
+            click.echo(f"{'would remove' if dry_run else 'removing'} {handle.instance_id} "
+                       f"(run {handle.run_id}, {handle.role}, {seen.state})")
         if not dry_run and leftovers:
-            be.terminate(leftovers)
+            be.stop(leftovers)
         be.close()
         click.echo(f"{len(leftovers)} leftover instance(s) {'found' if dry_run else 'removed'}")
     except MinionsError as exc:

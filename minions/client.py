@@ -7,8 +7,9 @@ next call can send a hash instead of the arrays.
 
 from __future__ import annotations
 
+import json
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -18,9 +19,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from minions import serde, tls
 from minions.errors import FunctionError, LaunchError, NonFiniteError, WireError
 from minions.protocol import Arrays, LearnResult, LearnTask, SampleResult, SampleTask
-from minions.runtime.server import SERVICE_NAME, TOKEN_HEADER
 from minions.v1 import function_pb2 as pb
 from minions.v1 import function_pb2_grpc as pb_grpc
+from minions.wire import MAX_BATCH_BYTES as MAX_RESULT_BYTES  # the driver's names for
+from minions.wire import MAX_MESSAGE_BYTES as MAX_SEND_BYTES  # the runtime's limits
+from minions.wire import SERVICE_NAME, TOKEN_HEADER
+from minions.wire import channel_options as channel_options  # re-exported
 
 
 class _Message(Protocol):
@@ -29,18 +33,6 @@ class _Message(Protocol):
 
 M = TypeVar("M", bound=_Message)
 R = TypeVar("R")
-
-MAX_SEND_BYTES = 16 << 20
-MAX_RECEIVE_BYTES = 256 << 20
-MAX_RESULT_BYTES = 4 << 30
-
-
-def channel_options() -> list[tuple[str, int]]:
-    return [
-        ("grpc.max_send_message_length", MAX_SEND_BYTES),
-        ("grpc.max_receive_message_length", MAX_RECEIVE_BYTES),
-        ("grpc.enable_retries", 0),
-    ]
 
 
 def open_channel(address: str, tls_cert: bytes | None = None) -> grpc.Channel:
@@ -214,3 +206,19 @@ class FunctionClient:
 
     def close(self) -> None:
         self._channel.close()
+
+
+def configure(address: str, boot_token: str, variables: Mapping[str, str],
+              tls_cert: bytes | None = None, timeout_s: float = 30.0) -> str:
+    """Give a generic runtime (started with a boot token) its run: `variables` are the
+    run's settings (`RuntimeSettings.to_env()` and `secrets()`); returns the role it
+    now serves. After this only the run's token is accepted there."""
+    request = pb.ConfigureRequest(settings_json=json.dumps(dict(variables)))
+    with open_channel(address, tls_cert) as channel:
+        try:
+            reply = pb_grpc.FunctionStub(channel).Configure(
+                request, timeout=timeout_s, metadata=_metadata(boot_token))
+        except grpc.RpcError as exc:
+            raise FunctionError(address, "Configure", f"{exc.code().name}: {exc.details()}") \
+                from exc
+    return str(reply.role)

@@ -24,10 +24,11 @@ from minions.errors import ConfigError
 
 T = typing.TypeVar("T")
 
-Check = Callable[[Any], str | None]
+Validator = Callable[[Any], str | None]
+"""A config field's check: the problem with a value ("must be > 0"), or None if it is fine."""
 
 
-def opt(default: Any, help: str, check: Check | None = None, flag: str | None = None) -> Any:
+def opt(default: Any, help: str, check: Validator | None = None, flag: str | None = None) -> Any:
     """A config field: its default, its help text, and an optional check
     that returns a problem description (or None when the value is fine)."""
     return field(default=default, metadata={"help": help, "check": check, "flag": flag})
@@ -45,11 +46,11 @@ def unit_interval(v: Any) -> str | None:
     return None if 0 <= v <= 1 else "must be in [0, 1]"
 
 
-def at_least(lo: int) -> Check:
+def at_least(lo: int) -> Validator:
     return lambda v: None if v >= lo else f"must be >= {lo}"
 
 
-def one_of(*choices: str) -> Check:
+def one_of(*choices: str) -> Validator:
     return lambda v: None if v in choices else f"must be one of {', '.join(choices)}"
 
 
@@ -185,18 +186,8 @@ class RunConfig:
     actors: int = opt(4, "actors per round (the fixed scheduler's I_k)", positive)
     max_actors: int = opt(32, "I_max: the most actors any round may get", positive)
     scheduler: str = opt("fixed", "scheduler plugin that picks the actors of each round "
-                                  "(fixed, max, increase, decrease, adapt, minions)")
-    schedule_step: int = opt(10, "increase/decrease: actors added or removed at each change",
-                             positive)
-    schedule_every: int = opt(10, "increase/decrease: rounds between changes", positive)
-    adapt_window: int = opt(5, "adapt: rounds of reward averaged (the paper's n)", positive)
-    scheduler_model: str | None = opt(
-        None, "minions: the learned scheduler's model file (best.pt of `minions scheduler "
-              "train`)",
-        lambda v: None if Path(v).is_file() else
-        "does not exist (train one with `minions scheduler train`, or give a model file's path)")
-    scheduler_sample: bool = opt(False, "minions: sample I_k from the policy instead of "
-                                        "taking the most likely count")
+                                  "(fixed, max, increase, decrease, adapt, minions); its "
+                                  "options are the [scheduler.NAME] table")
     target: float | None = opt(None, "stop when the round's mean episode reward reaches this "
                                      "(default: the env's reward_threshold)")
     budget: float = opt(1.0, "USD the run may spend; no round starts that could exceed it",
@@ -240,6 +231,21 @@ class Config:
     workload: WorkloadConfig = field(default_factory=WorkloadConfig)
     backend_options: dict[str, Any] = field(default_factory=dict)
     """The `[backend.<name>]` table of the TOML file, passed to the backend as is."""
+    scheduler_options: dict[str, Any] = field(default_factory=dict)
+    """The `[scheduler.<run.scheduler>]` table with the flags' values over it; the
+    scheduler's own Options dataclass checks it (`minions.scheduling.load_scheduler`)."""
+
+
+LEGACY_SCHEDULER_FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "schedule_step": ("step", ("increase", "decrease")),
+    "schedule_every": ("every", ("increase", "decrease")),
+    "adapt_window": ("window", ("adapt",)),
+    "scheduler_model": ("model", ("minions",)),
+    "scheduler_sample": ("sample", ("minions",)),
+}
+"""The [run] fields of config version 1 that became built-in schedulers' options:
+old name -> (its key in [scheduler.NAME], the schedulers that read it). Their flags
+(--adapt-window, ...) stay as aliases, and version-1 records and files still load."""
 
 
 # ----------------------------------------------------------------------------- loading
@@ -328,10 +334,11 @@ def build(cls: type, values: Mapping[str, Any], section: str) -> Any:
     return cls(**kwargs)
 
 
-def backend_options(cls: type[T], section: str, raw: Mapping[str, Any],
-                    env: Mapping[str, str] | None = None, env_prefix: str | None = None,
-                    aliases: Mapping[str, tuple[str, ...]] | None = None) -> T:
-    """A backend's options dataclass from its `[backend.NAME]` table and the environment.
+def plugin_options(cls: type[T], section: str, raw: Mapping[str, Any],
+                   env: Mapping[str, str] | None = None, env_prefix: str | None = None,
+                   aliases: Mapping[str, tuple[str, ...]] | None = None) -> T:
+    """A plugin's options dataclass from its table (`[backend.NAME]`, `[scheduler.NAME]`,
+    named by `section`) and, for backends, the environment.
 
     The table wins; then `env_prefix + FIELD` in capitals (MINIONS_AWS_CLUSTER);
     then the variables `aliases` names for a field (AWS_REGION), first set
@@ -368,17 +375,55 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError("--config", f"{path} is not valid TOML: {exc}") from exc
 
 
-CONFIG_VERSION = 1
-"""Version of the config formats (TOML `config_version`, a run's config.json)."""
+CONFIG_VERSION = 2
+"""Version of the config formats (TOML `config_version`, a run's config.json).
+2 moved the schedulers' options from [run] to [scheduler.NAME] tables;
+version-1 files and records still load (LEGACY_SCHEDULER_FIELDS)."""
+
+READABLE_VERSIONS = (1, 2)
 
 
-def _check_version(data: Mapping[str, Any], where: str) -> None:
+def _check_version(data: Mapping[str, Any], where: str) -> int:
     found = data.get("config_version", CONFIG_VERSION)
-    if found != CONFIG_VERSION:
+    if found not in READABLE_VERSIONS:
         raise ConfigError("config_version", f"{where} is config version {found!r}; this "
-                          f"minions reads version {CONFIG_VERSION}",
+                          f"minions reads versions "
+                          f"{', '.join(str(v) for v in READABLE_VERSIONS)}",
                           "use the minions version that wrote it, or rewrite the file for "
                           "this one (see `minions deploy --help`)")
+    return int(found)
+
+
+def _pop_legacy(values: dict[str, Any]) -> dict[str, Any]:
+    """Take the version-1 scheduler fields out of [run] values."""
+    return {name: values.pop(name) for name in LEGACY_SCHEDULER_FIELDS if name in values}
+
+
+def _refuse_legacy(run_table: Mapping[str, Any], where: str) -> None:
+    for name in LEGACY_SCHEDULER_FIELDS:
+        if name in run_table:
+            key, schedulers = LEGACY_SCHEDULER_FIELDS[name]
+            raise ConfigError(f"run.{name}", f"moved out of [run] in config version 2 ({where})",
+                              f"write `{key} = ...` in "
+                              f"{' or '.join(f'[scheduler.{s}]' for s in schedulers)}, "
+                              f"or say config_version = 1")
+
+
+def _scheduler_table(scheduler: str, table: Mapping[str, Any], *legacy: Mapping[str, Any],
+                     overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The chosen scheduler's options: its table, then version-1 fields (old records,
+    alias flags) that belong to it, then `overrides` (--scheduler-option)."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"scheduler.{scheduler}", "must be a table",
+                          f"write [scheduler.{scheduler}] with key = value lines")
+    out = dict(table)
+    for values in legacy:
+        for name, value in values.items():
+            key, schedulers = LEGACY_SCHEDULER_FIELDS[name]
+            if scheduler in schedulers:
+                out[key] = value
+    out.update(overrides or {})
+    return out
 
 
 def run_config_record(config: Config, run_id: str) -> dict[str, Any]:
@@ -388,12 +433,16 @@ def run_config_record(config: Config, run_id: str) -> dict[str, Any]:
     return {"config_version": CONFIG_VERSION, "minions": __version__, "run_id": run_id,
             "run": dataclasses.asdict(config.run),
             "workload": dataclasses.asdict(config.workload),
-            "backend": config.backend_options}
+            "backend": config.backend_options,
+            "scheduler": {config.run.scheduler: config.scheduler_options}}
 
 
 def load_run_config(run_dir: Path, run_overrides: Mapping[str, Any] | None = None
                     ) -> tuple[Config, str]:
-    """The Config and run id a run was started with (for `--resume`), checked again."""
+    """The Config and run id a run was started with (for `--resume`), checked again.
+
+    `run_overrides` may use the version-1 scheduler fields (the alias flags); a
+    version-1 record's own are moved into its scheduler's table."""
     path = run_dir / "config.json"
     try:
         data = json.loads(path.read_text())
@@ -402,31 +451,47 @@ def load_run_config(run_dir: Path, run_overrides: Mapping[str, Any] | None = Non
                           "give the folder of a run: runs/<run id>") from None
     except json.JSONDecodeError as exc:
         raise ConfigError("--resume", f"{path} is not valid JSON: {exc}") from exc
-    _check_version(data, str(path))
-    run = build(RunConfig, {**data["run"], **(run_overrides or {})}, "run")
+    version = _check_version(data, str(path))
+    run_values, overrides = dict(data["run"]), dict(run_overrides or {})
+    recorded = _pop_legacy(run_values) if version == 1 else {}
+    flags = _pop_legacy(overrides)
+    run = build(RunConfig, {**run_values, **overrides}, "run")
     workload = build(WorkloadConfig, data["workload"], "workload")
-    return Config(run=run, workload=workload, backend_options=dict(data["backend"])), \
-        str(data["run_id"])
+    tables = data.get("scheduler", {}) if version >= 2 else {}
+    scheduler = _scheduler_table(run.scheduler, tables.get(run.scheduler, {}), recorded, flags)
+    return Config(run=run, workload=workload, backend_options=dict(data["backend"]),
+                  scheduler_options=scheduler), str(data["run_id"])
 
 
 def load_config(
     file: Path | None = None,
     run_overrides: Mapping[str, Any] | None = None,
     workload_overrides: Mapping[str, Any] | None = None,
+    scheduler_overrides: Mapping[str, Any] | None = None,
 ) -> Config:
     """Merge defaults < preset < TOML file < flags into a checked Config.
 
-    The TOML file has a `[run]` table, a `[workload]` table and
-    `[backend.<name>]` tables.
+    The TOML file has a `[run]` table, a `[workload]` table, `[backend.<name>]`
+    and `[scheduler.<name>]` tables. `run_overrides` may use the version-1
+    scheduler fields (the alias flags: --adapt-window, ...); `scheduler_overrides`
+    (--scheduler-option) fill the chosen scheduler's table, over both.
     """
     data = read_toml(file) if file else {}
-    _check_version(data, str(file))
-    unknown = sorted(set(data) - {"config_version", "run", "workload", "backend"})
+    version = _check_version(data, str(file))
+    unknown = sorted(set(data) - {"config_version", "run", "workload", "backend", "scheduler"})
     if unknown:
         raise ConfigError(unknown[0], "is not a known table",
-                          "use [run], [workload], [backend.NAME] (and config_version = 1)")
-    run_values = {**data.get("run", {}), **(run_overrides or {})}
-    run = build(RunConfig, run_values, "run")
+                          "use [run], [workload], [backend.NAME], [scheduler.NAME] (and "
+                          f"config_version = {CONFIG_VERSION})")
+    run_table = dict(data.get("run", {}))
+    if version == 1:
+        from_file = _pop_legacy(run_table)
+    else:
+        _refuse_legacy(run_table, str(file))
+        from_file = {}
+    overrides = dict(run_overrides or {})
+    flags = _pop_legacy(overrides)
+    run = build(RunConfig, {**run_table, **overrides}, "run")
     workload_values = {**PRESETS[run.preset], **data.get("workload", {}),
                        **(workload_overrides or {})}
     workload = build(WorkloadConfig, workload_values, "workload")
@@ -437,4 +502,12 @@ def load_config(
     options = backend_tables.get(run.backend, {})
     if not isinstance(options, dict):
         raise ConfigError(f"backend.{run.backend}", "must be a table")
-    return Config(run=run, workload=workload, backend_options=dict(options))
+    scheduler_tables = data.get("scheduler", {})
+    if not isinstance(scheduler_tables, dict):
+        raise ConfigError("scheduler", "must hold [scheduler.NAME] tables",
+                          "put the scheduler's name in [run] scheduler = NAME and its "
+                          "options in [scheduler.NAME]")
+    scheduler = _scheduler_table(run.scheduler, scheduler_tables.get(run.scheduler, {}),
+                                 from_file, flags, overrides=scheduler_overrides)
+    return Config(run=run, workload=workload, backend_options=dict(options),
+                  scheduler_options=scheduler)

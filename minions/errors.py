@@ -56,6 +56,14 @@ class RunDirectoryError(MinionsError):
     """The run directory cannot be written (full disk, permissions) or holds another run."""
 
 
+class RecoveryError(MinionsError):
+    """A run directory cannot be resumed (missing, incompatible, or corrupt)."""
+
+
+class TraceError(MinionsError):
+    """A folder of recorded runs (the scheduler simulator's data) is missing or unusable."""
+
+
 class WorkloadError(MinionsError):
     """The environment or policy cannot be built (unknown id, unsupported space)."""
 

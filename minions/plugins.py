@@ -18,10 +18,11 @@ BACKENDS = "minions.backends"
 SCHEDULERS = "minions.schedulers"
 
 INSTALL_HINTS = {
-    (BACKENDS, "local"): "pip install -e backends/local   (distribution minions-local)",
-    (BACKENDS, "azure"): "pip install -e backends/azure   (distribution minions-azure)",
-    (BACKENDS, "aws"): "pip install -e backends/aws   (distribution minions-aws)",
+    (BACKENDS, name): f"pip install minions-{name} (or `pip install -e backends/{name}` "
+                      "from a source checkout)"
+    for name in ("local", "azure", "aws")
 }
+"""What to install for a backend the project ships: its distribution on PyPI."""
 
 
 @dataclass(frozen=True)

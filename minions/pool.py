@@ -25,10 +25,11 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from minions.backend import Backend, Instance, LaunchSpec
+from minions.backend import Backend, Handle, LaunchSpec
 from minions.billing import Ledger
 from minions.client import FunctionClient
 from minions.errors import LaunchError, PoolClosedError
+from minions.placement import Credentials, Ready, wait_ready
 
 log = logging.getLogger("minions.pool")
 
@@ -45,7 +46,8 @@ class WarmPolicy:
 class Worker:
     """A ready instance and the client that calls it."""
 
-    instance: Instance
+    handle: Handle
+    address: str
     client: FunctionClient
     warm_since: float | None = None
     ready_seconds: float = 0.0
@@ -53,7 +55,11 @@ class Worker:
 
     @property
     def instance_id(self) -> str:
-        return self.instance.instance_id
+        return self.handle.instance_id
+
+    @property
+    def role(self) -> str:
+        return self.handle.role
 
 
 @dataclass
@@ -68,14 +74,14 @@ class WarmPool:
     backend: Backend
     ledger: Ledger
     make_spec: Callable[[str], LaunchSpec]
-    token: str
+    credentials: Credentials
     policy: WarmPolicy = field(default_factory=WarmPolicy)
     launch_timeout_s: float = 120.0
     call_timeout_s: float = 300.0
     stats: PoolStats = field(default_factory=PoolStats)
     _warm: dict[str, list[Worker]] = field(default_factory=dict)
     _busy: dict[str, Worker] = field(default_factory=dict)
-    _pending: dict[str, Instance] = field(default_factory=dict)
+    _pending: dict[str, Handle] = field(default_factory=dict)
     """Launched, not yet ready: close() must reach these too."""
     _prewarming: dict[str, list[Future[None]]] = field(default_factory=dict)
     _background: ThreadPoolExecutor = field(
@@ -143,48 +149,40 @@ class WarmPool:
                 raise PoolClosedError(f"not launching {n} {role} instances: the run is ending")
             self._launches += 1
         try:
-            instances = self.backend.launch(specs)
+            handles = self.backend.place(specs)
             with self._lock:
-                for instance in instances:
-                    self.ledger.opened(instance)
-                    self._pending[instance.instance_id] = instance
-                self.stats.launched += len(instances)
+                for handle in handles:
+                    self.ledger.opened(handle)
+                    self._pending[handle.instance_id] = handle
+                self.stats.launched += len(handles)
         finally:
             with self._lock:
                 self._launches -= 1
                 self._launched.notify_all()
-
-        def ready(instance: Instance) -> Worker:
-            start = time.monotonic()
-            instance = self.backend.wait_ready(instance, self.launch_timeout_s)
-            self.ledger.ready(instance.instance_id)
-            assert instance.address is not None
-            client = FunctionClient(instance.instance_id, instance.address, self.token,
-                                    self.call_timeout_s, self.backend.context.tls_cert)
-            return Worker(instance, client, ready_seconds=time.monotonic() - start)
-
-        with ThreadPoolExecutor(max_workers=min(32, n)) as executor:
-            futures = [executor.submit(ready, i) for i in instances]
-            errors = [f.exception() for f in futures]
+        results = wait_ready(self.backend, handles, self.launch_timeout_s, self.credentials)
+        errors = [r for r in results if isinstance(r, LaunchError)]
         with self._lock:  # out of pending and into busy at once: close() sees it in one
-            for instance in instances:
-                self._pending.pop(instance.instance_id, None)
+            for handle in handles:
+                self._pending.pop(handle.instance_id, None)
             closing = self._closing
-            workers = [] if any(errors) or closing else [f.result() for f in futures]
+            workers = [] if errors or closing else [self._worker(r) for r in results
+                                                    if isinstance(r, Ready)]
             for w in workers:
                 self._busy[w.instance_id] = w
-        if any(errors) or closing:
-            for f in futures:
-                if f.exception() is None:
-                    f.result().client.close()
-            self._terminate_instances(instances)
+        if errors or closing:
+            self._stop_handles(handles)
             if closing:
                 raise PoolClosedError(f"{n} {role} instances started as the run ended; "
                                       "they were stopped")
-            first = next(e for e in errors if e is not None)
-            raise LaunchError(f"{sum(e is not None for e in errors)} of {n} {role} instances "
-                              f"failed to start: {first}") from first
+            raise LaunchError(f"{len(errors)} of {n} {role} instances failed to start: "
+                              f"{errors[0]}") from errors[0]
         return workers
+
+    def _worker(self, ready: Ready) -> Worker:
+        self.ledger.ready(ready.instance_id)
+        client = FunctionClient(ready.instance_id, ready.address, self.credentials.token,
+                                self.call_timeout_s, self.credentials.tls_cert)
+        return Worker(ready.handle, ready.address, client, ready_seconds=ready.ready_seconds)
 
     def release(self, workers: Sequence[Worker], healthy: bool = True) -> None:
         """Return workers: kept warm by the policy, terminated otherwise (or if not healthy)."""
@@ -193,7 +191,7 @@ class WarmPool:
         with self._lock:
             for w in workers:
                 self._busy.pop(w.instance_id, None)
-                warm = self._warm.setdefault(w.instance.role, [])
+                warm = self._warm.setdefault(w.role, [])
                 keep = self.policy.keep < 0 or len(warm) < self.policy.keep
                 if healthy and keep and self.policy.ttl_s > 0 and not self._closing:
                     w.warm_since = now
@@ -232,16 +230,16 @@ class WarmPool:
             return
         for w in workers:
             w.client.close()
-        self._terminate_instances([w.instance for w in workers])
+        self._stop_handles([w.handle for w in workers])
 
-    def _terminate_instances(self, instances: Sequence[Instance]) -> None:
+    def _stop_handles(self, handles: Sequence[Handle]) -> None:
         try:
-            self.backend.terminate(instances)
+            self.backend.stop(handles)
         finally:
             stopped = time.time()
-            for instance in instances:
-                if instance.instance_id in self.ledger.lives:
-                    self.ledger.closed(instance.instance_id, stopped)
+            for handle in handles:
+                if handle.instance_id in self.ledger.lives:
+                    self.ledger.closed(handle.instance_id, stopped)
 
     def close(self) -> None:
         """Terminate every instance the pool holds, warm, busy or starting, and
@@ -260,4 +258,4 @@ class WarmPool:
             self._pending.clear()
         self._stop(workers)
         if pending:
-            self._terminate_instances(pending)
+            self._stop_handles(pending)

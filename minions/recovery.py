@@ -33,7 +33,7 @@ import torch
 from minions import jsonl, rundir
 from minions.backend import Backend
 from minions.billing import Ledger
-from minions.errors import MinionsError, RunDirectoryError
+from minions.errors import RecoveryError, RunDirectoryError
 from minions.protocol import Arrays
 from minions.scheduling import RoundState
 from minions.workload.normalize import RunningMeanStd
@@ -43,10 +43,6 @@ log = logging.getLogger("minions.recovery")
 CHECKPOINT_FORMAT = 2
 """Version of checkpoint.pt; a checkpoint of another format is refused."""
 CHECKPOINT = "checkpoint.pt"
-
-
-class RecoveryError(MinionsError):
-    """A run directory cannot be resumed (missing, incompatible, or corrupt)."""
 
 
 @dataclass
@@ -157,28 +153,22 @@ def truncate_metrics(path: Path, last_round: int) -> None:
 
 
 def sweep_orphans(backend: Backend, ledger: Ledger, run_id: str) -> int:
-    """gc on start: terminate what this run left running (billing it) and any
+    """gc on start: stop what this run left running (billing it) and any
     instance of any run past its expiry. Returns how many were removed."""
     now = time.time()
     mine, expired = [], []
-    for inst in backend.list_instances(None):
-        if inst.run_id == run_id:
-            mine.append(inst)
-        else:
-            expires = inst.details.get("expires_at")
-            try:
-                if expires is not None and float(expires) < now:
-                    expired.append(inst)
-            except (TypeError, ValueError):
-                continue
-    for inst in mine:
-        if inst.instance_id not in ledger.lives:
-            ledger.opened(inst)
+    for handle in backend.find(None):
+        if handle.run_id == run_id:
+            mine.append(handle)
+        elif handle.expires_at is not None and handle.expires_at < now:
+            expired.append(handle)
+    for handle in mine:
+        if handle.instance_id not in ledger.lives:
+            ledger.opened(handle)
     if mine or expired:
         log.warning("removing %d leftover instance(s) of this run and %d expired one(s)",
                     len(mine), len(expired))
-        backend.terminate(mine + expired)
-    for inst in mine:
-        ledger.closed(inst.instance_id)
+        backend.stop(mine + expired)
+    for handle in mine:
+        ledger.closed(handle.instance_id)
     return len(mine) + len(expired)
-

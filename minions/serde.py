@@ -4,7 +4,8 @@ This module and the two gRPC edges (minions.client, minions.runtime.server)
 are the only users of the generated stubs. Arrays travel as raw bytes with
 their dtype and shape, split into chunks of at most `chunk_bytes`; the
 receiving side checks every chunk against an allow-list of dtypes and
-explicit size limits before it allocates anything.
+explicit size limits (`minions.wire`, shared with both gRPC edges) before it
+allocates anything.
 
 uint8 and bool arrays of at least `COMPRESS_MIN_BYTES` (Atari frames) are
 LZ4-compressed chunk by chunk, where that saves at least a tenth of the
@@ -46,10 +47,18 @@ from minions.protocol import (
     SampleTask,
 )
 from minions.v1 import function_pb2 as pb
+from minions.wire import (
+    CHUNK_BYTES,
+    EXPANSION_ALLOWANCE,
+    MAX_ARRAY_DIMS,
+    MAX_ARRAYS,
+    MAX_BATCH_BYTES,
+    MAX_CHUNK_RAW_BYTES,
+    MAX_EXPANSION,
+    MAX_NAME_CHARS,
+    MAX_WORKLOAD_JSON,
+)
 from minions.workload import framestack
-
-CHUNK_BYTES = 1 << 20
-"""Default payload of one chunk: 1 MiB streams faster than one large message."""
 
 WEIGHTS_PREFIX, OPTIMIZER_PREFIX, BATCH_PREFIX = "w/", "opt/", "batch/"
 """How a message's arrays are named: policy weights, optimizer state, batch."""
@@ -57,16 +66,12 @@ WEIGHTS_PREFIX, OPTIMIZER_PREFIX, BATCH_PREFIX = "w/", "opt/", "batch/"
 ALLOWED_DTYPES = frozenset(
     {"<f2", "<f4", "<f8", "|i1", "<i2", "<i4", "<i8", "|u1", "<u2", "<u4", "<u8", "|b1"}
 )
-MAX_ARRAY_DIMS = 8
-
 COMPRESSIBLE_DTYPES = frozenset({"|u1", "|b1"})
 """Compressed when large: frames and masks. Float arrays (weights, values)
 barely compress with a fast codec, so they go raw."""
 COMPRESS_MIN_BYTES = 64 << 10
 COMPRESS_KEEP_RATIO = 0.9
 """A compressed chunk is sent only if it is at most this fraction of the raw one."""
-MAX_CHUNK_RAW_BYTES = 64 << 20
-"""The largest decompressed size one chunk may declare."""
 
 
 def _encode(piece: memoryview, compress: bool) -> tuple[bytes, int]:
@@ -201,24 +206,6 @@ def _copy_when_decoded(decoded: Future[np.ndarray], out: np.ndarray) -> None:
     out[:] = decoded.result()
 
 
-MAX_EXPANSION = 128
-"""The most bytes a message may make us hold per byte of chunk data it has sent, beyond
-EXPANSION_ALLOWANCE: both what its chunks decompress to and the memory its arrays take
-are refused or deferred past that (see ArrayAssembler).
-
-LZ4 expands at most ~255x (a run of one byte value). Stacked Atari frames from real
-rollouts (random play through the actor's preprocessing, 8 envs, sent as serde sends
-them: each frame once, then LZ4) expand far less: a whole message of ALE/Pong-v5
-frames, the most compressible game measured, 72-76x (its most compressible 1 MiB chunk
-143x); Breakout 60x (166x); MontezumaRevenge, Venture, Skiing, Tennis 21-28x;
-SpaceInvaders 17x; Freeway 13x."""
-EXPANSION_ALLOWANCE = 16 << 20
-"""Bytes a message may hold beyond MAX_EXPANSION x its data, so a run of very
-compressible chunks (black frames) at the start of a message is never refused."""
-MAX_NAME_CHARS = 256
-"""The longest array name accepted (real ones are under 64 characters)."""
-
-
 @dataclasses.dataclass
 class _Partial:
     """An array being received, its memory allocated as the bytes arrive.
@@ -255,8 +242,8 @@ class ArrayAssembler:
     them (and raises theirs).
     """
 
-    max_total_bytes: int = 2 << 30
-    max_arrays: int = 4096
+    max_total_bytes: int = MAX_BATCH_BYTES
+    max_arrays: int = MAX_ARRAYS
     _partial: dict[str, _Partial] = dataclasses.field(default_factory=dict)
     _done: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     _decoding: list[Future[Any]] = dataclasses.field(default_factory=list)
@@ -386,7 +373,7 @@ class ArrayAssembler:
 
 
 def assemble(
-    chunks: Iterable[pb.ArrayChunk], max_total_bytes: int = 2 << 30
+    chunks: Iterable[pb.ArrayChunk], max_total_bytes: int = MAX_BATCH_BYTES
 ) -> dict[str, np.ndarray]:
     assembler = ArrayAssembler(max_total_bytes=max_total_bytes)
     for chunk in chunks:
@@ -427,10 +414,6 @@ def first_non_finite(arrays: Mapping[str, np.ndarray]) -> str | None:
 
 
 # ----------------------------------------------------------------------------- messages
-
-
-MAX_WORKLOAD_JSON = 64 << 10
-"""The longest workload_json accepted (a real one is under 1 kB)."""
 
 
 def workload_from_json(text: str) -> WorkloadConfig:

@@ -28,11 +28,13 @@ import torch
 from tenacity import Retrying, retry_if_exception_type, stop_after_attempt
 
 from minions import jsonl, plugins, rundir
-from minions.backend import Backend, BackendContext, LaunchSpec, Resources
+from minions.backend import Backend, LaunchSpec, Resources
+from minions.backend_tables import FaultInjection, OpenedBackend, open_backend
 from minions.billing import Ledger
 from minions.budget import TERMINATE_MARGIN_S, OpenLife, RoundLimits, affordable_actors
 from minions.config import Config, load_run_config, run_config_record
 from minions.errors import FunctionError, LaunchError, MinionsError, RunDirectoryError
+from minions.placement import Credentials, observe_one
 from minions.pool import WarmPolicy, WarmPool, Worker
 from minions.protocol import Arrays, LearnResult, LearnTask, SampleResult, SampleTask
 from minions.recovery import (
@@ -42,10 +44,11 @@ from minions.recovery import (
     sweep_orphans,
     truncate_metrics,
 )
+from minions.runtime.settings import RuntimeSettings
 from minions.scheduling import RoundState, Scheduler, load_scheduler
 from minions.serde import content_hash, state_hash
 from minions.tls import make_run_certificate
-from minions.workload.envs import describe, function_settings
+from minions.workload.envs import describe, env_access
 from minions.workload.normalize import RunningMeanStd, discounted_returns
 from minions.workload.policy import ActorCritic
 from minions.workload.ppo import make_optimizer
@@ -108,6 +111,121 @@ class RoundMetrics:
 
 
 @dataclass
+class Slots:
+    """One phase's slots (its actors, or its one learner) while they are called.
+
+    The phase's threads (one a slot) each replace their own slot's worker and
+    add to `failures` under the lock; the driver's thread marks `cancelled`.
+    """
+
+    role: str
+    workers: list[Worker | None]
+    """The worker each slot holds: None while one is to be launched for it."""
+    attempts: int
+    """Attempts each slot has left (one fewer when the joint launch failed)."""
+    cancelled: set[int] = field(default_factory=set)
+    """Slots cancelled at the round deadline: never retried, their result dropped."""
+    failures: int = 0
+    """Calls or launches that failed (each retried on a new instance)."""
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def failed(self) -> None:
+        with self._lock:
+            self.failures += 1
+
+
+@dataclass(frozen=True)
+class Collected:
+    """The actor phase's result: the finished rollouts, slot order, and its timings."""
+
+    results: list[SampleResult]
+    actor_calls: list[float]
+    """Each finished actor's call seconds, in the order of `results`."""
+    new_actors: int
+    """Actors launched on demand (not warm) when the phase asked for them."""
+    failed_calls: int
+    stragglers_cancelled: int
+    started: float
+    acquired: float
+    released: float
+    """time.perf_counter() when the phase started, had its actors and gave them back."""
+
+    @property
+    def env_steps(self) -> int:
+        return sum(r.stats.env_steps for r in self.results)
+
+
+@dataclass(frozen=True)
+class Updated:
+    """The learner phase's result: the learned state, what the call took, its timings."""
+
+    learned: LearnResult
+    learn_call: float
+    """The learner's call seconds (transfer both ways and the update)."""
+    bytes_to_learner: int
+    failed_calls: int
+    acquired: float
+    finished: float
+    """time.perf_counter() when the phase had its learner, and when it gave it back."""
+
+
+@dataclass(frozen=True)
+class PlayedRound:
+    """What round `round` did: its two phases and the interruptions they survived."""
+
+    round: int
+    actors: int
+    collected: Collected
+    updated: Updated
+    interruptions: int
+
+
+@dataclass(frozen=True)
+class RunTotals:
+    """The run's figures once a round is closed: from the ledger and the run's clock."""
+
+    env_steps: int
+    round_cost: float
+    total_cost: float
+    budget_left: float
+    elapsed: float
+
+
+def round_metrics(r: PlayedRound, totals: RunTotals) -> RoundMetrics:
+    """The metrics line of round `r`, from its phases' results and the run's totals."""
+    c, u, stats = r.collected, r.updated, r.updated.learned.stats
+    returns = [x for res in c.results for x in res.stats.episode_returns]
+    slowest = int(np.argmax(c.actor_calls))  # its call less its work: the transfer
+    work = c.results[slowest].stats
+    launch_time, learner_acquire_time = c.acquired - c.started, u.acquired - c.released
+    round_time, actor_time_max = u.finished - c.started, float(max(c.actor_calls))
+    return RoundMetrics(
+        round=r.round, actors=r.actors,
+        reward_mean=float(np.mean(returns)) if returns else None, episodes=len(returns),
+        learner_loss=stats.loss, kl=stats.kl, entropy=stats.entropy, learner_time=u.learn_call,
+        actor_time_mean=float(np.mean(c.actor_calls)), actor_time_max=actor_time_max,
+        round_time=round_time, round_cost=totals.round_cost, total_cost=totals.total_cost,
+        budget_left=totals.budget_left, env_steps=c.env_steps,
+        total_env_steps=totals.env_steps, elapsed=totals.elapsed,
+        launch_time=launch_time,
+        sample_time=max(x.stats.sample_seconds + x.stats.setup_seconds for x in c.results),
+        actor_transfer_time=max(0.0, c.actor_calls[slowest] - work.sample_seconds
+                                - work.setup_seconds),
+        learner_acquire_time=learner_acquire_time, learn_time=stats.learn_seconds,
+        learner_transfer_time=max(0.0, u.learn_call - stats.learn_seconds),
+        overhead_time=max(0.0, round_time - launch_time - actor_time_max
+                          - learner_acquire_time - u.learn_call),
+        warm_actors=r.actors - c.new_actors, new_actors=c.new_actors,
+        kl_coef=stats.kl_coef,
+        explained_variance=stats.explained_variance
+        if math.isfinite(stats.explained_variance) else 0.0,
+        bytes_to_learner=u.bytes_to_learner,
+        failed_calls=c.failed_calls + u.failed_calls,
+        stragglers_cancelled=c.stragglers_cancelled, interruptions=r.interruptions,
+    )
+
+
+@dataclass
 class RunSummary:
     run_id: str
     run_dir: str
@@ -149,11 +267,6 @@ def new_run_id(name: str | None) -> str:
     return name or time.strftime("run-%Y%m%d-%H%M%S-") + secrets.token_hex(2)
 
 
-def open_backend(name: str, context: BackendContext) -> Backend:
-    cls = plugins.load(plugins.BACKENDS, name, Backend)
-    return cls(context)
-
-
 class Trainer:
     def __init__(self, config: Config, on_round: Callable[[RoundMetrics], None] | None = None,
                  run_id: str | None = None, scheduler: Scheduler | None = None) -> None:
@@ -170,8 +283,9 @@ class Trainer:
         self.token = secrets.token_urlsafe(32)
         self.space = describe(config.workload.env_id)  # fails fast on a bad env id
         self.target = run.target if run.target is not None else self.space.reward_threshold
-        self.scheduler = scheduler or load_scheduler(run.scheduler, run, self.target)
-        self.backend_cls = plugins.load(plugins.BACKENDS, run.backend, Backend)
+        self.scheduler = scheduler or load_scheduler(run.scheduler, run, self.target,
+                                                     config.scheduler_options)
+        self.backend_cls = plugins.load(plugins.BACKENDS, run.backend, Backend)  # checked early
         self.actor_resources = Resources(run.actor_vcpus, run.actor_memory_gb)
         self.learner_resources = Resources(run.learner_vcpus, run.learner_memory_gb,
                                            run.learner_gpus)
@@ -190,6 +304,8 @@ class Trainer:
         self.ret_rms = RunningMeanStd(())
         self.summary: RunSummary | None = None
         """Set when `run` ends, however it ends (None while it runs, or if it never did)."""
+        self.faults: FaultInjection | None = None
+        """The [backend.NAME.faults] plan, read when the backend is opened."""
 
     @classmethod
     def resume(cls, run_dir: Path, run_overrides: dict[str, Any] | None = None,
@@ -207,17 +323,25 @@ class Trainer:
 
     # ------------------------------------------------------------------ plumbing
     def _spec(self, role: str) -> LaunchSpec:
+        """What a function of `role` needs, all of it built here: a backend adds only
+        where the runtime listens."""
         run = self.config.run
+        actor = role == "actor"
+        env_modules, env_path = env_access(self.config.workload.env_id)
+        faults = self.faults.for_instance(role) if self.faults else None
+        settings = RuntimeSettings(
+            token=self.token, run_id=self.run_id, role=role,
+            # torch threads: the vCPUs the platform really gives (and bills)
+            threads=max(1, int((self.actor_billed if actor else self.learner_billed).vcpus)),
+            idle_limit_s=run.idle_limit_s, max_lifetime_s=run.max_lifetime_s,
+            call_timeout_s=run.call_timeout_s, faults=faults or "",
+            env_modules=env_modules, env_path=env_path,  # the only modules it may import
+            tls_cert=self.certificate.cert_pem.decode() if self.certificate else "",
+            tls_key=self.certificate.key_pem.decode() if self.certificate else "")
         return LaunchSpec(
             run_id=self.run_id, role=role,
-            resources=self.actor_resources if role == "actor" else self.learner_resources,
-            environment={"MINIONS_IDLE_LIMIT_S": str(run.idle_limit_s),
-                         "MINIONS_MAX_LIFETIME_S": str(run.max_lifetime_s),
-                         "MINIONS_CALL_TIMEOUT_S": str(run.call_timeout_s),
-                         # the run's env module, the only one its functions may import
-                         **function_settings(self.config.workload.env_id)},
-            secrets={"MINIONS_TOKEN": self.token,
-                     **(self.certificate.secrets() if self.certificate else {})},
+            resources=self.actor_resources if actor else self.learner_resources,
+            environment=settings.to_env(), secrets=settings.secrets(),
             expires_at=time.time() + run.max_lifetime_s,
         )
 
@@ -297,20 +421,20 @@ class Trainer:
         run = self.config.run
         self._open_run_dir()
         opened.run_dir = True
-        context = BackendContext(runs_root=Path(run.runs_root), options=self.config.backend_options,
-                                 run_id=self.run_id, run_dir=self.run_dir, token=self.token,
-                                 tls_cert=self.certificate.cert_pem if self.certificate else None)
-        backend: Backend = self.backend_cls(context)
+        opened_backend = open_backend(run.backend, self.config.backend_options,
+                                      Path(run.runs_root), self.run_id, self.run_dir)
+        backend = opened_backend.backend
+        self.faults = opened_backend.section.faults
         stack.callback(self._close_backend, backend)
-        ledger = opened.ledger = Ledger(
-            backend.price_sheet(), self.run_dir / "ledger.jsonl",
-            {role: backend.price_sheet_for(role) for role in ("actor", "learner")})
+        ledger = opened.ledger = self._ledger(opened_backend)
         if self.resuming:
-            live = {i.instance_id for i in backend.list_instances(self.run_id)}
+            live = {h.instance_id for h in backend.find(self.run_id)}
             ledger.recover(live, run.max_lifetime_s + TERMINATE_MARGIN_S)
         sweep_orphans(backend, ledger, self.run_id)  # gc on start
         self._fit_to(backend)
-        pool = WarmPool(backend, ledger, self._spec, self.token,
+        credentials = Credentials(self.token,
+                                  self.certificate.cert_pem if self.certificate else None)
+        pool = WarmPool(backend, ledger, self._spec, credentials,
                         WarmPolicy(run.keep_warm, run.warm_ttl_s),
                         run.launch_timeout_s, run.call_timeout_s)
         stack.callback(pool.close)
@@ -318,6 +442,11 @@ class Trainer:
         self.obs_rms, self.ret_rms = s.obs_rms, s.ret_rms
         opened.start = time.monotonic() - s.elapsed
         return pool, ledger, s
+
+    def _ledger(self, opened: OpenedBackend) -> Ledger:
+        """The run's ledger, billing each role by its (overridden) price sheet."""
+        sheets = {role: opened.price_sheet(role) for role in ("actor", "learner")}
+        return Ledger(sheets["actor"], self.run_dir / "ledger.jsonl", sheets)
 
     def _fit_to(self, backend: Backend) -> None:
         """Take the sizes the backend bills, and cut I_max to its quota."""
@@ -333,10 +462,10 @@ class Trainer:
         """Terminate what the run still has running (launches a Ctrl-C cut short too),
         then close the backend."""
         try:
-            leftovers = backend.list_instances(self.run_id)
+            leftovers = backend.find(self.run_id)
             if leftovers:
-                log.warning("terminating %d leftover instances", len(leftovers))
-                backend.terminate(leftovers)
+                log.warning("stopping %d leftover instances", len(leftovers))
+                backend.stop(leftovers)
         finally:
             backend.close()
 
@@ -392,14 +521,13 @@ class Trainer:
             if actors < 1:
                 return STOP_BUDGET
             cost_before = ledger.total()
-            m, s.weights, s.optimizer, s.kl_coef = self._round(
+            played, s.weights, s.optimizer, s.kl_coef = self._round(
                 k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef)
-            s.round, s.env_steps = k, s.env_steps + m.env_steps
-            m.total_env_steps = s.env_steps
-            m.round_cost = ledger.total() - cost_before
-            m.total_cost = ledger.total()
-            m.budget_left = run.budget - m.total_cost
-            m.elapsed = s.elapsed = time.monotonic() - start
+            s.round, s.env_steps = k, s.env_steps + played.collected.env_steps
+            total_cost = ledger.total()
+            s.elapsed = time.monotonic() - start
+            m = round_metrics(played, RunTotals(s.env_steps, total_cost - cost_before, total_cost,
+                                                run.budget - total_cost, s.elapsed))
             if m.reward_mean is not None:
                 s.rewards.append(m.reward_mean)
             s.round_state = RoundState(
@@ -421,93 +549,86 @@ class Trainer:
     def _round(
         self, k: int, actors: int, pool: WarmPool, ledger: Ledger, weights: Arrays,
         optimizer_state: Arrays, kl_coef: float,
-    ) -> tuple[RoundMetrics, Arrays, Arrays, float]:
-        cfg, run = self.config.workload, self.config.run
-        t0 = time.perf_counter()
-        if pool.warm_count("learner") == 0:
-            pool.prewarm("learner")  # its cold start overlaps the actor phase
+    ) -> tuple[PlayedRound, Arrays, Arrays, float]:
+        """Round k: collect rollouts on `actors` actors, pre-warm the next round's, and
+        update the policy on the learner. Returns what the round did and the state the
+        next round starts from (its weights carrying the running statistics)."""
         interruptions_before = self.interruptions
-        failures = [0] * actors         # failed calls and launches, per actor slot
-        learner_failures = [0]
-        workers, attempts = self._acquire_all(pool, "actor", actors, failures)
-        t1 = time.perf_counter()
-        cold = sum(1 for w in workers if w is None or w.ready_seconds > 0)
-        weights_hash = content_hash(weights)
-        seeds = [run.seed * 1_000_003 + k * SEED_STRIDE_ROUND + i * SEED_STRIDE_ACTOR
-                 for i in range(actors)]
+        collected = self._collect(k, actors, pool, ledger, weights)
+        if k < self.config.run.max_rounds:
+            self._prewarm_next_round(pool, ledger)
+        batch = concat_rollouts([r.rollout for r in collected.results])
+        updated = self._update(k, batch, pool, ledger, weights, optimizer_state, kl_coef)
+        played = PlayedRound(k, actors, collected, updated,
+                             self.interruptions - interruptions_before)
+        learned = updated.learned
+        return (played, self._fold_statistics(batch, learned.weights), learned.optimizer,
+                learned.stats.kl_coef)
 
-        cancelled: set[int] = set()
+    def _collect(self, k: int, actors: int, pool: WarmPool, ledger: Ledger,
+                 weights: Arrays) -> Collected:
+        """The actor phase: start the learner's cold start if none is warm (it overlaps
+        this phase), acquire the actors, sample on each (`_sample`) and release them."""
+        started = time.perf_counter()
+        if pool.warm_count("learner") == 0:
+            pool.prewarm("learner")
+        slots = self._acquire_all(pool, "actor", actors)
+        acquired = time.perf_counter()
+        cold = sum(1 for w in slots.workers if w is None or w.ready_seconds > 0)
+        try:
+            finished = self._sample(k, pool, ledger, slots, weights)
+        finally:
+            pool.release([w for w in slots.workers if w is not None])
+        released = time.perf_counter()
+        actor_calls = [w.client.last.call_seconds for slot, _ in finished
+                       if (w := slots.workers[slot]) is not None]
+        return Collected(
+            results=[r for _, r in finished], actor_calls=actor_calls, new_actors=cold,
+            failed_calls=slots.failures, stragglers_cancelled=len(slots.cancelled),
+            started=started, acquired=acquired, released=released)
+
+    def _sample(self, k: int, pool: WarmPool, ledger: Ledger, slots: Slots,
+                weights: Arrays) -> list[tuple[int, SampleResult]]:
+        """Sample a rollout in every slot at once, each with its own seed, retrying a
+        failed call on a new instance; past the round deadline, cut the stragglers.
+        Returns the slots that finished, with their results."""
+        cfg, run = self.config.workload, self.config.run
+        weights_hash = content_hash(weights)
 
         def sample(slot: int) -> SampleResult:
-            task = SampleTask(cfg, weights_hash, None, seeds[slot], cfg.num_envs,
-                              cfg.steps_per_env)
-            return self._with_retries(pool, ledger, "actor", workers, slot, failures, attempts,
-                                      lambda w: w.client.sample(task, weights), cancelled)
+            seed = run.seed * 1_000_003 + k * SEED_STRIDE_ROUND + slot * SEED_STRIDE_ACTOR
+            task = SampleTask(cfg, weights_hash, None, seed, cfg.num_envs, cfg.steps_per_env)
+            return self._with_retries(pool, ledger, slots, slot,
+                                      lambda w: w.client.sample(task, weights))
 
-        try:
-            with ThreadPoolExecutor(max_workers=actors) as executor:
-                futures = [executor.submit(sample, slot) for slot in range(actors)]
-                self._cut_stragglers(futures, workers, cancelled, actors)
-                finished = [(slot, f.result()) for slot, f in enumerate(futures)
-                            if slot not in cancelled]
-        finally:
-            pool.release([w for w in workers if w is not None])
-        t2 = time.perf_counter()
-        if k < run.max_rounds:
-            self._prewarm_next_round(pool, ledger)
-        results = [r for _, r in finished]
-        batch = concat_rollouts([r.rollout for r in results])
+        actors = len(slots.workers)
+        with ThreadPoolExecutor(max_workers=actors) as executor:
+            futures = [executor.submit(sample, slot) for slot in range(actors)]
+            self._cut_stragglers(futures, slots)
+            return [(slot, f.result()) for slot, f in enumerate(futures)
+                    if slot not in slots.cancelled]
 
+    def _update(self, k: int, batch: Arrays, pool: WarmPool, ledger: Ledger, weights: Arrays,
+                optimizer_state: Arrays, kl_coef: float) -> Updated:
+        """The learner phase: acquire the learner (pre-warmed during the actor phase),
+        run the PPO update on `batch` from the round's state, retrying a failed call on
+        a new instance, and release it."""
+        cfg, run = self.config.workload, self.config.run
         task = LearnTask(cfg, state_hash(weights, optimizer_state), None, None, batch, kl_coef,
                          seed=run.seed * 1_000_003 + k)
-        learners, learner_attempts = self._acquire_all(pool, "learner", 1, learner_failures)
-        t3 = time.perf_counter()
+        slots = self._acquire_all(pool, "learner", 1)
+        acquired = time.perf_counter()
         try:
             learned: LearnResult = self._with_retries(
-                pool, ledger, "learner", learners, 0, learner_failures, learner_attempts,
-                lambda w: w.client.learn(task, weights, optimizer_state))
+                pool, ledger, slots, 0, lambda w: w.client.learn(task, weights, optimizer_state))
         finally:
-            pool.release([w for w in learners if w is not None])
-        learner = learners[0]
+            pool.release([w for w in slots.workers if w is not None])
+        learner = slots.workers[0]
         assert learner is not None
-        t4 = time.perf_counter()
-
-        returns = [r for res in results for r in res.stats.episode_returns]
-        actor_calls = [w.client.last.call_seconds for slot, _ in finished
-                       if (w := workers[slot]) is not None]
-        sample_time = max(r.stats.sample_seconds + r.stats.setup_seconds for r in results)
-        slowest = int(np.argmax(actor_calls))
-        stats = learned.stats
-        learn_call = learner.client.last.call_seconds
-        launch_time = t1 - t0
-        round_time = t4 - t0
-        m = RoundMetrics(
-            round=k, actors=actors,
-            reward_mean=float(np.mean(returns)) if returns else None, episodes=len(returns),
-            learner_loss=stats.loss, kl=stats.kl, entropy=stats.entropy,
-            learner_time=learn_call,
-            actor_time_mean=float(np.mean(actor_calls)), actor_time_max=float(max(actor_calls)),
-            round_time=round_time, round_cost=0.0, total_cost=0.0, budget_left=0.0,
-            env_steps=sum(r.stats.env_steps for r in results), total_env_steps=0, elapsed=0.0,
-            launch_time=launch_time, sample_time=sample_time,
-            actor_transfer_time=max(0.0, actor_calls[slowest]
-                                    - results[slowest].stats.sample_seconds
-                                    - results[slowest].stats.setup_seconds),
-            learner_acquire_time=t3 - t2, learn_time=stats.learn_seconds,
-            learner_transfer_time=max(0.0, learn_call - stats.learn_seconds),
-            overhead_time=0.0,
-            warm_actors=actors - cold, new_actors=cold,
-            kl_coef=stats.kl_coef,
-            explained_variance=stats.explained_variance
-            if math.isfinite(stats.explained_variance) else 0.0,
-            bytes_to_learner=learner.client.last.bytes_sent,
-            failed_calls=sum(failures) + learner_failures[0],
-            stragglers_cancelled=len(cancelled),
-            interruptions=self.interruptions - interruptions_before,
-        )
-        m.overhead_time = max(0.0, round_time - m.launch_time - m.actor_time_max
-                              - m.learner_acquire_time - learn_call)
-        return m, self._fold_statistics(batch, learned.weights), learned.optimizer, stats.kl_coef
+        return Updated(learned=learned, learn_call=learner.client.last.call_seconds,
+                       bytes_to_learner=learner.client.last.bytes_sent,
+                       failed_calls=slots.failures, acquired=acquired,
+                       finished=time.perf_counter())
 
     def _fold_statistics(self, batch: Arrays, weights: Arrays) -> Arrays:
         """Fold the round's raw observations and discounted returns into the running
@@ -549,19 +670,18 @@ class Trainer:
     def _note_interruption(self, pool: WarmPool, worker: Worker) -> None:
         """Count a failed call whose instance the platform says was interrupted (Spot)."""
         try:
-            pool.backend.status(worker.instance)
-        except Exception as exc:  # a status query must not hide the call's own failure
-            log.debug("status of %s after a failed call: %s", worker.instance_id, exc)
+            seen = observe_one(pool.backend, worker.handle)
+        except Exception as exc:  # an observe must not hide the call's own failure
+            log.debug("observing %s after a failed call: %s", worker.instance_id, exc)
             return
-        if worker.instance.details.get("interrupted"):
+        if seen.interrupted:
             with self._lock:
                 self.interruptions += 1
 
-    def _cut_stragglers(self, futures: list[Future[SampleResult]],
-                        workers: list[Worker | None], cancelled: set[int], actors: int) -> None:
+    def _cut_stragglers(self, futures: list[Future[SampleResult]], slots: Slots) -> None:
         """Wait for the actors; past the round deadline, once the quorum has finished,
         cancel the rest. A cancelled actor's rollout is dropped whole, never retried."""
-        run = self.config.run
+        run, actors, cancelled = self.config.run, len(futures), slots.cancelled
         if run.round_deadline_s is None or run.quorum >= 1.0:
             wait(futures)
             return
@@ -579,62 +699,59 @@ class Trainer:
         for slot, f in enumerate(futures):
             if not f.done():
                 cancelled.add(slot)
-                worker = workers[slot]
+                worker = slots.workers[slot]
                 if worker is not None:
                     worker.client.cancel()
         log.warning("round deadline: %d of %d actors finished, %d cancelled",
                     actors - len(cancelled), actors, len(cancelled))
         wait(futures)
 
-    def _acquire_all(self, pool: WarmPool, role: str, n: int, failures: list[int]
-                     ) -> tuple[list[Worker | None], int]:
-        """Acquire n workers at once; return them and the attempts each slot has left.
+    def _acquire_all(self, pool: WarmPool, role: str, n: int) -> Slots:
+        """Acquire n workers at once, as n slots with the attempts each has left.
 
-        If the launch fails, that was every slot's first attempt: the slots
-        come back empty and `_with_retries` launches one for each.
+        If the launch fails, that was every slot's first attempt (one failure):
+        the slots come back empty and `_with_retries` launches one for each.
         """
         attempts = 1 + self.config.run.call_retries
         try:
-            return list(pool.acquire(role, n)), attempts
+            return Slots(role, list(pool.acquire(role, n)), attempts)
         except LaunchError as exc:
-            failures[0] += 1
             if attempts == 1:
                 raise
             log.warning("%s; launching %s instances one by one", exc, role)
-            return [None] * n, attempts - 1
+            return Slots(role, [None] * n, attempts - 1, failures=1)
 
-    def _with_retries(self, pool: WarmPool, ledger: Ledger, role: str,
-                      workers: list[Worker | None], slot: int, failures: list[int],
-                      attempts: int, call: Callable[[Worker], T],
-                      cancelled: set[int] | None = None) -> T:
-        """Run `call` on workers[slot]; if the call or a launch fails, drop that
-        instance and retry on a new one, `attempts` times in all.
+    def _with_retries(self, pool: WarmPool, ledger: Ledger, slots: Slots, slot: int,
+                      call: Callable[[Worker], T]) -> T:
+        """Run `call` on the slot's worker; if the call or a launch fails, drop that
+        instance and retry on a new one, with the attempts the slot has left.
 
         A failed call's partial data is never used: a stream is assembled
-        whole or raises. The slot ends holding the worker that answered.
+        whole or raises. The slot ends holding the worker that answered; a slot
+        cancelled at the round deadline raises StragglerCancelled, unretried.
         """
         for attempt in Retrying(retry=retry_if_exception_type((FunctionError, LaunchError)),
-                                stop=stop_after_attempt(attempts),
+                                stop=stop_after_attempt(slots.attempts),
                                 reraise=True):
             with attempt:
-                if cancelled is not None and slot in cancelled:
+                if slot in slots.cancelled:
                     raise StragglerCancelled(f"slot {slot} was cancelled at the round deadline")
-                worker = workers[slot]
+                worker = slots.workers[slot]
                 if worker is None:
                     try:
-                        worker = workers[slot] = pool.acquire(role, 1)[0]
+                        worker = slots.workers[slot] = pool.acquire(slots.role, 1)[0]
                     except LaunchError:
-                        failures[slot] += 1
+                        slots.failed()
                         raise
                 try:
                     result = call(worker)
                 except FunctionError as exc:
-                    workers[slot] = None
+                    slots.workers[slot] = None
                     self._note_interruption(pool, worker)
                     pool.release([worker], healthy=False)
-                    if cancelled is not None and slot in cancelled:
+                    if slot in slots.cancelled:
                         raise StragglerCancelled(str(exc)) from exc
-                    failures[slot] += 1
+                    slots.failed()
                     log.warning("%s; retrying on a new instance", exc)
                     raise
                 ledger.busy(worker.instance_id, worker.client.last.call_seconds)

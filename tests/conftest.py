@@ -5,8 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from minions.backend import BackendContext, Instance
-from minions.testing.backend_contract import contract_spec, contract_token
+from minions.backend import BackendContext
+from minions.placement import Ready
+from minions.testing.backend_contract import contract_spec, contract_token, start
 from minions_local import LocalBackend
 
 
@@ -39,16 +40,14 @@ def token() -> str:
 
 @pytest.fixture
 def local_backend(tmp_path: Path, token: str) -> Iterator[LocalBackend]:
-    backend = LocalBackend(BackendContext(runs_root=tmp_path / "runs", run_id="test-run",
-                                          token=token))
+    backend = LocalBackend(BackendContext(runs_root=tmp_path / "runs", run_id="test-run"))
     yield backend
-    backend.terminate(backend.list_instances(None))
+    backend.stop(backend.find(None))
 
 
 @pytest.fixture
-def runtime(local_backend: LocalBackend) -> Iterator[Instance]:
+def runtime(local_backend: LocalBackend) -> Iterator[Ready]:
     """One real runtime process that serves both actor and learner calls."""
-    spec = contract_spec(local_backend, role="any")
-    [instance] = local_backend.launch([spec])
-    yield local_backend.wait_ready(instance, 60.0)
-    local_backend.terminate([instance])
+    [ready] = start(local_backend, [contract_spec(local_backend, role="any")])
+    yield ready
+    local_backend.stop([ready.handle])

@@ -208,8 +208,8 @@ def test_a_failed_launch_is_retried_on_new_instances(tmp_path: Path) -> None:
 
 def test_round_deadline_cancels_a_straggler_once_the_quorum_is_in(tmp_path: Path) -> None:
     config = tmp_path / "straggler.toml"
-    config.write_text('[backend.local]\nfault_instances = 1\n'
-                      '[backend.local.faults]\nslow_factor = 5000.0\nroles = ["actor"]\n')
+    config.write_text('[backend.local.faults]\ninstances = 1\nslow_factor = 5000.0\n'
+                      'roles = ["actor"]\n')
     actors, envs, steps = 3, 2, 64
     result = deploy(tmp_path, "--config", str(config), "--run-name", "quorum",
                     "--actors", str(actors), "--num-envs", str(envs),

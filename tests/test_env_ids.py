@@ -12,13 +12,14 @@ from pathlib import Path
 
 import pytest
 
-from minions.backend import Instance
 from minions.client import FunctionClient
 from minions.config import WorkloadConfig, load_config
 from minions.errors import FunctionError, WorkloadError
+from minions.placement import Ready
 from minions.protocol import SampleTask
 from minions.runtime.settings import RuntimeSettings
 from minions.serde import content_hash
+from minions.testing.backend_contract import start
 from minions.trainer import Trainer
 from minions.workload.envs import check_env_allowed, describe, env_modules, function_settings
 from minions.workload.policy import ActorCritic
@@ -183,7 +184,7 @@ def test_the_driver_finds_an_env_package_in_its_folder_and_only_that(
         describe("sibling:Env")
 
 
-def sample(instance: Instance, token: str, env_id: str, policy_of: str = MATCH_SIGN) -> int:
+def sample(instance: Ready, token: str, env_id: str, policy_of: str = MATCH_SIGN) -> int:
     """One real Sample call of `env_id`, with weights of a policy for `policy_of`."""
     cfg = WorkloadConfig(env_id=env_id, hidden_sizes=(8,), num_envs=2, steps_per_env=8)
     weights = weights_to_arrays(ActorCritic(describe(policy_of), cfg.hidden_sizes))
@@ -215,8 +216,7 @@ def test_a_function_imports_only_the_run_env_modules_and_never_from_its_cwd(
     spec = dataclasses.replace(
         spec, environment={**spec.environment, "MINIONS_ENV_MODULES": "tests.user_envs,planted"},
         secrets={"MINIONS_TOKEN": token})
-    [instance] = local_backend.launch([spec])
-    instance = local_backend.wait_ready(instance, 60.0)
+    [instance] = start(local_backend, [spec])
 
     assert sample(instance, token, MATCH_SIGN) == 16  # loaded from MINIONS_ENV_PATH
     with pytest.raises(FunctionError, match=r"INVALID_ARGUMENT: .*'os:abort' imports module "

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from minions.workload.ppo import gae
+from minions.workload.gae import gae
 
 
 def col(*xs: float) -> np.ndarray:

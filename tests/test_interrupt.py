@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from minions.backend import Instance, LaunchSpec, PriceSheet
+from minions.backend import Handle, LaunchSpec, Observation, PriceSheet
 from minions.config import load_config
 from minions.testing import kill_resume
 from minions.trainer import Trainer
@@ -26,8 +26,10 @@ DEPLOY = [*kill_resume.DEPLOY, "--backend", "local", "--target", "1e9", "--max-r
 
 class CtrlC(LocalBackend):
     """The local backend, with a Ctrl-C landing in one of its verbs (once, on the main
-    thread: the only one a real Ctrl-C reaches)."""
+    thread: the only one a real Ctrl-C reaches). Registered as backend `ctrlc` by the
+    `ctrlc_plugin` fixture, so the trainer loads it as it loads any backend."""
 
+    name = "ctrlc"
     verb = ""
     closed = 0
 
@@ -40,28 +42,47 @@ class CtrlC(LocalBackend):
         self._maybe_interrupt("price_sheet")
         return super().price_sheet()
 
-    def list_instances(self, run_id: str | None = None) -> list[Instance]:
-        self._maybe_interrupt("list_instances")
-        return super().list_instances(run_id)
+    def find(self, run_id: str | None = None) -> list[Handle]:
+        self._maybe_interrupt("find")
+        return super().find(run_id)
 
-    def launch(self, specs: Sequence[LaunchSpec]) -> list[Instance]:
-        started = super().launch(specs)   # real processes, not yet handed to the pool
-        self._maybe_interrupt("launch")
+    def place(self, specs: Sequence[LaunchSpec]) -> list[Handle]:
+        started = super().place(specs)    # real processes, not yet handed to the pool
+        self._maybe_interrupt("place")
         return started
+
+    def observe(self, handles: Sequence[Handle]) -> list[Observation]:
+        self._maybe_interrupt("observe")  # the core waiting for what it placed
+        return super().observe(handles)
 
     def close(self) -> None:
         type(self).closed += 1
         super().close()
 
 
-@pytest.mark.parametrize("verb", ["price_sheet", "list_instances", "launch"])
+@pytest.fixture
+def ctrlc_plugin(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Register CtrlC in the `minions.backends` entry-point group, as an installed
+    distribution would (a dist-info folder on sys.path); its name."""
+    dist = tmp_path / "site" / "minions_ctrlc_test-0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: minions-ctrlc-test\n"
+                                   "Version: 0\n")
+    (dist / "entry_points.txt").write_text(
+        f"[minions.backends]\n{CtrlC.name} = tests.test_interrupt:CtrlC\n")
+    monkeypatch.syspath_prepend(str(dist.parent))
+    return CtrlC.name
+
+
+@pytest.mark.parametrize("verb", ["price_sheet", "find", "place", "observe"])
 def test_an_interrupt_during_the_setup_closes_everything_and_writes_a_summary(
-        tmp_path: Path, verb: str) -> None:
-    config = load_config(None, {"runs_root": str(tmp_path), "run_name": verb, "max_rounds": "2",
-                                "actors": "2", "progress": "false"},
+        tmp_path: Path, verb: str, ctrlc_plugin: str) -> None:
+    runs = tmp_path / "runs"
+    config = load_config(None, {"runs_root": str(runs), "run_name": verb, "max_rounds": "2",
+                                "actors": "2", "progress": "false", "backend": ctrlc_plugin},
                          {"num_envs": "2", "steps_per_env": "32", "epochs": "1"})
     trainer = Trainer(config)
-    trainer.backend_cls = CtrlC
+    assert trainer.backend_cls is CtrlC
     CtrlC.verb, CtrlC.closed = verb, 0
     with pytest.raises(KeyboardInterrupt):
         trainer.run()
@@ -69,12 +90,12 @@ def test_an_interrupt_during_the_setup_closes_everything_and_writes_a_summary(
     assert CtrlC.closed == 1
     assert trainer.summary is not None and trainer.summary.stop_reason == "interrupted"
     assert trainer.summary.rounds == 0
-    written = json.loads((tmp_path / verb / "summary.json").read_text())
+    written = json.loads((runs / verb / "summary.json").read_text())
     assert written["stop_reason"] == "interrupted"
-    ids = run_instance_ids(tmp_path / verb)
-    assert bool(ids) == (verb == "launch")        # the launch did start runtimes ...
+    ids = run_instance_ids(runs / verb)
+    assert bool(ids) == (verb in ("place", "observe"))  # the placement started runtimes ...
     assert runtime_pids(ids) == []                # ... and none is left
-    assert not list((tmp_path / verb).glob("instances/*.json"))
+    assert not list((runs / verb).glob("instances/*.json"))
 
 
 def first_stderr_line(proc: subprocess.Popen[str], prefix: str) -> Callable[[], bool]:

@@ -40,10 +40,10 @@ def model_file(tmp_path: Path, max_actors: int = 8, seed: int = 0) -> Path:
     return path
 
 
-def learned(path: Path, **run: str) -> LearnedScheduler:
-    config = load_config(None, {"scheduler": "minions", "scheduler_model": str(path),
-                                "max_actors": "8", **run})
-    scheduler = load_scheduler("minions", config.run, 475.0)
+def learned(path: Path, sample: bool = False, **run: str) -> LearnedScheduler:
+    config = load_config(None, {"scheduler": "minions", "max_actors": "8", **run}, {},
+                         {"model": str(path), "sample": str(sample).lower()})
+    scheduler = load_scheduler("minions", config.run, 475.0, config.scheduler_options)
     assert isinstance(scheduler, LearnedScheduler)
     return scheduler
 
@@ -79,8 +79,7 @@ def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @given(state=states(), budget=big, sample=st.booleans())
 def test_action_always_in_range(model_path: Path, state: RoundState, budget: float,
                                 sample: bool) -> None:
-    scheduler = learned(model_path, budget=repr(budget),
-                        scheduler_sample="true" if sample else "false")
+    scheduler = learned(model_path, sample, budget=repr(budget))
     assert 1 <= scheduler.decide(state) <= 8
 
 
@@ -93,6 +92,8 @@ def test_action_in_range_for_every_head_even_an_extreme_one(tmp_path: Path) -> N
         data["policy"]["4.bias"] = bias
         torch.save(data, path)
         assert learned(path).decide(RoundState(3, 1, 50, 0.1, 1, 1, 2, 0.5, 8)) == index + 1
+        cut = RoundState(3, 1, 50, 0.1, 1, 1, 2, 0.5, 3)   # a quota cut I_max to 3
+        assert learned(path).decide(cut) == min(index + 1, 3)   # the model keeps 8 actions
 
 
 def test_save_load_round_trip_keeps_weights_metadata_and_decisions(tmp_path: Path) -> None:
@@ -117,8 +118,8 @@ def test_save_load_round_trip_keeps_weights_metadata_and_decisions(tmp_path: Pat
 def test_refuses_another_i_max_an_unknown_version_and_a_foreign_file(tmp_path: Path) -> None:
     path = model_file(tmp_path, max_actors=8)
     with pytest.raises(ConfigError, match=r"I_max = 8.*max_actors = 32.*--max-actors 8"):
-        load_scheduler("minions", load_config(None, {"scheduler_model": str(path),
-                                                     "max_actors": "32"}).run)
+        load_scheduler("minions", load_config(None, {"max_actors": "32"}).run,
+                       options={"model": str(path)})
     data = torch.load(path, weights_only=True)
     data["version"] = VERSION + 1
     torch.save(data, tmp_path / "future.pt")
@@ -133,17 +134,20 @@ def test_refuses_another_i_max_an_unknown_version_and_a_foreign_file(tmp_path: P
 
 
 def test_missing_model_is_a_config_error_naming_the_field_and_the_fix(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"run.scheduler_model.*does not exist.*scheduler train"):
-        load_config(None, {"scheduler": "minions", "scheduler_model": str(tmp_path / "no.pt")})
-    with pytest.raises(ConfigError, match=r"run.scheduler_model.*required.*--scheduler-model"):
-        load_scheduler("minions", load_config(None, {"scheduler": "minions"}).run)
+    run = load_config(None, {"scheduler": "minions", "max_actors": "8"}).run
+    with pytest.raises(ConfigError, match=r"scheduler\.minions\.model.*does not exist.*"
+                                          r"scheduler train"):
+        load_scheduler("minions", run, options={"model": str(tmp_path / "no.pt")})
+    with pytest.raises(ConfigError, match=r"scheduler\.minions\.model.*required.*"
+                                          r"--scheduler-option model=PATH"):
+        load_scheduler("minions", run)
 
 
 def test_greedy_is_deterministic_and_sampling_explores(model_path: Path) -> None:
     state = RoundState(2, 1.0, 40.0, 0.02, 0.3, 0.2, 0.6, 0.9, 8)
     greedy = learned(model_path)
     assert len({greedy.decide(state) for _ in range(20)}) == 1
-    sampler = learned(model_path, scheduler_sample="true")   # a fresh net is near uniform
+    sampler = learned(model_path, sample=True)   # a fresh net is near uniform
     assert len({sampler.decide(state) for _ in range(200)}) > 4
 
 

@@ -1,5 +1,6 @@
-"""ActorCritic's hand-written distributions against torch.distributions, and
-the weight and optimizer round-trips of minions.workload.state."""
+"""ActorCritic's hand-written distributions against torch.distributions, the
+actor's sampler (minions.workload.rollout.sample) against them, and the weight
+and optimizer round-trips of minions.workload.state."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ from torch.distributions import Categorical, Normal, kl_divergence
 from minions.config import WorkloadConfig
 from minions.errors import WireError
 from minions.workload.envs import SpaceInfo
-from minions.workload.policy import ActorCritic
+from minions.workload.policy import ActorCritic, mlp
 from minions.workload.ppo import make_optimizer
+from minions.workload.rollout import Rollout, sample
 from minions.workload.state import (
     load_optimizer,
     load_weights,
@@ -87,48 +89,79 @@ def test_box_logp_entropy_kl_match_normal() -> None:
                                kl_divergence(Normal(means, std), Normal(other_means, std)).sum(-1))
 
 
-def test_discrete_act_shapes_and_logp_match_evaluate() -> None:
+class FixedObsEnvs:
+    """A vector env that shows the same observations at every step: reward 0, no ends."""
+
+    def __init__(self, obs: torch.Tensor) -> None:
+        self.obs = obs.numpy().copy()
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, object]]:
+        return self.obs.copy(), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, ...]:
+        n = len(self.obs)
+        return self.obs.copy(), np.zeros(n, np.float32), np.zeros(n, bool), np.zeros(n, bool), {}
+
+
+def sampled(model: ActorCritic, space: SpaceInfo, obs: torch.Tensor, steps: int = 1,
+            seed: int = 0) -> Rollout:
+    """What an actor samples from `model` seeing `obs` for `steps` steps."""
+    return sample(model, FixedObsEnvs(obs), steps, 0.99, seed, space.action_low,
+                  space.action_high)
+
+
+def test_discrete_sample_shapes_and_logp_match_evaluate() -> None:
     model = make(DISCRETE)
     obs = obs_for(DISCRETE)
-    torch.manual_seed(4)
-    actions, logp, values = model.act(obs)
-    assert actions.shape == (64,) and actions.dtype == torch.int64
-    assert logp.shape == (64,) and values.shape == (64,)
+    arrays = sampled(model, DISCRETE, obs, steps=2, seed=4).arrays
+    assert arrays["actions"].shape == (2, 64) and arrays["actions"].dtype == np.int64
+    assert arrays["logp"].shape == (2, 64) and arrays["values"].shape == (2, 64)
+    actions = torch.from_numpy(arrays["actions"][0])
     assert ((actions >= 0) & (actions < 3)).all()
-    assert not actions.requires_grad and not logp.requires_grad
     new_logp, entropy, new_values, params = model.evaluate(obs, actions)
     assert params.shape == (64, 3) and entropy.shape == (64,)
-    torch.testing.assert_close(new_logp.detach(), logp)
-    torch.testing.assert_close(new_values.detach(), values)
-    torch.testing.assert_close(values, model.value(obs).detach())
+    torch.testing.assert_close(new_logp.detach(), torch.from_numpy(arrays["logp"][0]))
+    torch.testing.assert_close(new_values.detach(), torch.from_numpy(arrays["values"][0]))
     assert new_logp.requires_grad  # evaluate is what the learner differentiates
 
 
-def test_discrete_act_samples_the_policy() -> None:
+def test_discrete_sample_draws_from_the_policy() -> None:
     model = make(DISCRETE)
-    obs = obs_for(DISCRETE, n=1).expand(20000, -1)
-    torch.manual_seed(5)
-    actions, _, _ = model.act(obs)
-    freq = torch.bincount(actions, minlength=3).float() / 20000
-    probs = torch.softmax(model.dist_params(obs[:1]).detach(), -1)[0]
-    torch.testing.assert_close(freq, probs, atol=0.02, rtol=0)
+    obs = obs_for(DISCRETE, n=1).repeat(200, 1)
+    actions = sampled(model, DISCRETE, obs, steps=100, seed=5).arrays["actions"]
+    freq = np.bincount(actions.reshape(-1), minlength=3) / actions.size
+    probs = torch.softmax(model.dist_params(obs[:1]).detach(), -1)[0].numpy()
+    np.testing.assert_allclose(freq, probs, atol=0.02, rtol=0)
 
 
-def test_box_act_shapes_and_logp_match_evaluate() -> None:
+def test_box_sample_shapes_and_logp_match_evaluate() -> None:
     model = make(BOX)
     obs = obs_for(BOX)
-    torch.manual_seed(6)
-    actions, logp, values = model.act(obs)
-    assert actions.shape == (64, 2) and actions.dtype == torch.float32
-    assert logp.shape == (64,) and values.shape == (64,)
+    arrays = sampled(model, BOX, obs, steps=2, seed=6).arrays
+    assert arrays["actions"].shape == (2, 64, 2) and arrays["actions"].dtype == np.float32
+    assert arrays["logp"].shape == (2, 64) and arrays["values"].shape == (2, 64)
+    actions = torch.from_numpy(arrays["actions"][0])
     new_logp, _, new_values, means = model.evaluate(obs, actions)
+    logp = torch.from_numpy(arrays["logp"][0])
     torch.testing.assert_close(new_logp.detach(), logp)
-    torch.testing.assert_close(new_values.detach(), values)
+    torch.testing.assert_close(new_values.detach(), torch.from_numpy(arrays["values"][0]))
     ref = Normal(means.detach(), model.log_std.detach().exp()).log_prob(actions).sum(-1)
     torch.testing.assert_close(logp, ref)
     # the samples spread by the policy's std around its means
     z = (actions - means.detach()) / model.log_std.detach().exp()
     assert 0.7 < float(z.std()) < 1.3
+
+
+def test_mlp_is_tanh_between_orthogonal_layers_with_the_output_gain() -> None:
+    torch.manual_seed(0)
+    net = mlp(6, (16, 16), 4, out_gain=0.01)
+    assert [type(m) for m in net] == [torch.nn.Linear, torch.nn.Tanh] * 2 + [torch.nn.Linear]
+    first, last = net[0], net[-1]
+    assert isinstance(first, torch.nn.Linear) and isinstance(last, torch.nn.Linear)
+    # orthogonal rows scaled by the gain: W W^T = gain^2 I (4 outputs <= 16 inputs)
+    torch.testing.assert_close(last.weight @ last.weight.T, 1e-4 * torch.eye(4))
+    torch.testing.assert_close(first.weight.T @ first.weight, 2.0 * torch.eye(6))
+    assert not last.bias.any() and not first.bias.any()
 
 
 def _update(model: ActorCritic, opt: torch.optim.Optimizer, obs: torch.Tensor,
@@ -145,8 +178,7 @@ def _update(model: ActorCritic, opt: torch.optim.Optimizer, obs: torch.Tensor,
 def test_state_round_trip_reproduces_the_next_update(space: SpaceInfo) -> None:
     cfg = WorkloadConfig(hidden_sizes=HIDDEN)
     obs = obs_for(space, n=32)
-    torch.manual_seed(7)
-    actions = make(space).act(obs)[0]
+    actions = torch.from_numpy(sampled(make(space), space, obs, seed=7).arrays["actions"][0])
 
     source = make(space, seed=0)
     source_opt = make_optimizer(source, cfg)

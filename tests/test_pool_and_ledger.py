@@ -11,7 +11,7 @@ import pytest
 
 from minions.backend import (
     BackendContext,
-    Instance,
+    Handle,
     InstanceState,
     LaunchSpec,
     PriceSheet,
@@ -19,8 +19,9 @@ from minions.backend import (
 )
 from minions.billing import Ledger, read_ledger
 from minions.errors import LaunchError, PoolClosedError
-from minions.pool import WarmPolicy, WarmPool
-from minions.testing.backend_contract import contract_spec, tiny_sample
+from minions.placement import Ready
+from minions.pool import WarmPolicy, WarmPool, Worker
+from minions.testing.backend_contract import contract_credentials, contract_spec, tiny_sample
 from minions_local import LocalBackend
 from tests.conftest import runtime_pids
 
@@ -31,7 +32,13 @@ PRICES = PriceSheet("test", vcpu_second=1e-3, gb_second=1e-4, granularity_s=1.0,
 def make_pool(backend: LocalBackend, tmp_path: Path, policy: WarmPolicy) -> WarmPool:
     ledger = Ledger(PRICES, tmp_path / "ledger.jsonl")
     return WarmPool(backend, ledger, lambda role: contract_spec(backend, role),
-                    backend.context.token or "", policy, launch_timeout_s=60.0)
+                    contract_credentials(backend), policy, launch_timeout_s=60.0)
+
+
+def sample_on(pool: WarmPool, worker: Worker) -> int:
+    """One real Sample call on the worker's instance."""
+    return tiny_sample(Ready(worker.handle, worker.address, worker.ready_seconds),
+                       pool.credentials)
 
 
 def test_price_sheet_rounds_up_and_applies_the_minimum() -> None:
@@ -43,12 +50,12 @@ def test_price_sheet_rounds_up_and_applies_the_minimum() -> None:
 
 
 def test_warm_instance_serves_the_next_round_and_its_idle_time_is_billed(
-        local_backend: LocalBackend, tmp_path: Path, token: str) -> None:
+        local_backend: LocalBackend, tmp_path: Path) -> None:
     pool = make_pool(local_backend, tmp_path, WarmPolicy(keep=-1, ttl_s=30.0))
     try:
         [first] = pool.acquire("actor", 1)
         assert first.ready_seconds > 0
-        tiny_sample(first.instance, token)
+        sample_on(pool, first)
         pool.ledger.busy(first.instance_id, 0.05)
         pool.release([first])
         time.sleep(1.5)                                    # warm and idle, billed
@@ -56,7 +63,7 @@ def test_warm_instance_serves_the_next_round_and_its_idle_time_is_billed(
         assert again.instance_id == first.instance_id      # no new launch
         assert again.ready_seconds == 0.0
         assert pool.stats.launched == 1 and pool.stats.warm_hits == 1
-        tiny_sample(again.instance, token)
+        sample_on(pool, again)
         pool.release([again])
     finally:
         pool.close()
@@ -74,7 +81,8 @@ def test_no_keep_policy_terminates_on_release(local_backend: LocalBackend,
     workers = pool.acquire("actor", 2)
     pool.release(workers)
     assert pool.warm_count("actor") == 0
-    assert all(local_backend.status(w.instance) == InstanceState.STOPPED for w in workers)
+    seen = local_backend.observe([w.handle for w in workers])
+    assert all(o.state == InstanceState.STOPPED for o in seen)
     pool.close()
 
 
@@ -87,7 +95,7 @@ def test_warm_instances_expire_after_their_ttl(local_backend: LocalBackend,
     time.sleep(0.7)
     pool.reap()
     assert pool.warm_count("actor") == 0 and pool.stats.expired == 1
-    assert local_backend.list_instances(None) == []
+    assert local_backend.find(None) == []
     pool.close()
 
 
@@ -97,10 +105,10 @@ def test_partial_launch_failure_releases_what_started(local_backend: LocalBacken
                   contract_spec(local_backend, MINIONS_MAX_LIFETIME_S="never")])
     ledger = Ledger(PRICES, tmp_path / "ledger.jsonl")
     pool = WarmPool(local_backend, ledger, lambda role: next(specs),
-                    local_backend.context.token or "", WarmPolicy(), launch_timeout_s=60.0)
+                    contract_credentials(local_backend), WarmPolicy(), launch_timeout_s=60.0)
     with pytest.raises(LaunchError, match="1 of 3 actor instances failed"):
         pool.acquire("actor", 3)
-    assert local_backend.list_instances(None) == []
+    assert local_backend.find(None) == []
     assert runtime_pids({i for i in ledger.lives}) == []
     assert len(read_ledger(tmp_path / "ledger.jsonl")) == 3   # all three billed, all closed
     pool.close()
@@ -122,7 +130,7 @@ def test_ledger_total_is_the_sum_of_its_records(local_backend: LocalBackend,
 
 
 def test_prewarm_starts_in_the_background_and_acquire_uses_it(
-        local_backend: LocalBackend, tmp_path: Path, token: str) -> None:
+        local_backend: LocalBackend, tmp_path: Path) -> None:
     pool = make_pool(local_backend, tmp_path, WarmPolicy(keep=-1, ttl_s=30.0))
     try:
         started = time.monotonic()
@@ -131,36 +139,34 @@ def test_prewarm_starts_in_the_background_and_acquire_uses_it(
         workers = pool.acquire("actor", 2)
         assert pool.stats.launched == 2 and pool.stats.warm_hits == 2
         assert all(w.ready_seconds == 0.0 for w in workers)
-        tiny_sample(workers[0].instance, token)
+        sample_on(pool, workers[0])
         pool.release(workers)
         pool.prewarm("learner", 1)
     finally:
         pool.close()          # refuses the learner's launch or, if it began, waits and stops it
-    assert local_backend.list_instances(None) == []
+    assert local_backend.find(None) == []
     records = read_ledger(tmp_path / "ledger.jsonl")
     assert len(records) in (2, 3) and not pool.ledger.open_lives()   # what started is billed
 
 
 class SlowLaunchBackend(LocalBackend):
-    """The real local backend, whose launch signals when it begins and then waits for
-    `proceed` before it starts the process: a launch caught in flight."""
+    """The real local backend, whose place signals when it begins and then waits for
+    `proceed` before it starts the process: a placement caught in flight."""
 
     began = threading.Event()
     proceed = threading.Event()
 
-    def launch(self, specs: Sequence[LaunchSpec]) -> list[Instance]:
+    def place(self, specs: Sequence[LaunchSpec]) -> list[Handle]:
         self.began.set()
         self.proceed.wait(30)
-        return super().launch(specs)
+        return super().place(specs)
 
 
-def test_close_stops_a_launch_in_flight_and_refuses_later_ones(tmp_path: Path,
-                                                               token: str) -> None:
+def test_close_stops_a_launch_in_flight_and_refuses_later_ones(tmp_path: Path) -> None:
     """A thread the caller never joined (a Ctrl-C inside executor.submit leaves one)
     relaunches while the run closes its pool: close must wait for that launch and
     stop it, and every later launch is refused, so nothing outlives the run."""
-    backend = SlowLaunchBackend(BackendContext(runs_root=tmp_path / "runs", run_id="test-run",
-                                               token=token))
+    backend = SlowLaunchBackend(BackendContext(runs_root=tmp_path / "runs", run_id="test-run"))
     pool = make_pool(backend, tmp_path, WarmPolicy(keep=-1, ttl_s=30.0))
     [warm] = pool.acquire("actor", 1)
     pool.release([warm])
@@ -186,7 +192,7 @@ def test_close_stops_a_launch_in_flight_and_refuses_later_ones(tmp_path: Path,
     thread.join(60)
     assert not closer.is_alive() and not thread.is_alive()
     assert len(outcome) == 1 and isinstance(outcome[0], PoolClosedError)
-    assert backend.list_instances(None) == []
+    assert backend.find(None) == []
     records = read_ledger(tmp_path / "ledger.jsonl")
     assert len(records) == 2                                    # both billed, both closed
     assert runtime_pids({r["instance_id"] for r in records}) == []

@@ -16,8 +16,9 @@ from torch.distributions import Categorical, Normal, kl_divergence
 from minions.config import WorkloadConfig
 from minions.errors import WorkloadError
 from minions.workload.envs import describe, make_vector_env
+from minions.workload.gae import gae
 from minions.workload.policy import ActorCritic
-from minions.workload.ppo import adapt_kl_coef, gae, make_optimizer, ppo_update
+from minions.workload.ppo import adapt_kl_coef, make_optimizer, ppo_update
 from minions.workload.rollout import sample
 
 HIDDEN = (64, 64)

@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from minions.backend import Instance, InstanceState, Resources
+from minions.backend import Handle, Resources
 from minions.billing import Ledger, read_ledger
-from minions.errors import ConfigError
+from minions.errors import ConfigError, RecoveryError
 from minions.recovery import (
     CHECKPOINT,
-    RecoveryError,
     RunDirectoryError,
     TrainingState,
     load_checkpoint,
@@ -146,7 +145,7 @@ def test_ledger_recovery_bills_every_unclosed_launch(tmp_path: Path) -> None:
     now = time.time()
     res = Resources(1.0, 1.5)
     for iid, age in (("closed", 50.0), ("alive", 20.0), ("gone", 30.0), ("ancient", 5000.0)):
-        ledger.opened(Instance(iid, "run", "actor", res, InstanceState.PENDING, now - age))
+        ledger.opened(Handle(iid, "run", "actor", res, now - age))
     ledger.closed("closed", at=now - 40.0)
     with path.open("a") as fh:
         fh.write('{"instance_id": "torn", "ro')  # the driver died mid-write

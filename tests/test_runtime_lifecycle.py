@@ -6,53 +6,51 @@ import time
 
 import pytest
 
-from minions.backend import InstanceState
+from minions.backend import Handle, InstanceState
 from minions.client import FunctionClient
 from minions.errors import ConfigError
 from minions.runtime.settings import RuntimeSettings
-from minions.testing.backend_contract import contract_spec
+from minions.testing.backend_contract import contract_spec, start
 from minions_local import LocalBackend
 
 
-def wait_stopped(backend: LocalBackend, instance, within: float) -> float:  # type: ignore[no-untyped-def]
-    start = time.monotonic()
-    while time.monotonic() - start < within:
-        if backend.status(instance) == InstanceState.STOPPED:
-            return time.monotonic() - start
+def wait_stopped(backend: LocalBackend, handle: Handle, within: float) -> float:
+    began = time.monotonic()
+    while time.monotonic() - began < within:
+        [seen] = backend.observe([handle])
+        if seen.state == InstanceState.STOPPED:
+            return time.monotonic() - began
         time.sleep(0.1)
     raise AssertionError(f"instance still running after {within} s")
 
 
 @pytest.mark.parametrize("limit", ["MINIONS_IDLE_LIMIT_S", "MINIONS_MAX_LIFETIME_S"])
 def test_runtime_exits_by_itself(local_backend: LocalBackend, limit: str) -> None:
-    [instance] = local_backend.launch([contract_spec(local_backend, **{limit: "1.5"})])
-    local_backend.wait_ready(instance, 60.0)
-    wait_stopped(local_backend, instance, within=15.0)
-    log = (local_backend.context.runs_root / instance.run_id / "logs"
-           / f"{instance.instance_id}.log").read_text()
+    [ready] = start(local_backend, [contract_spec(local_backend, **{limit: "1.5"})])
+    wait_stopped(local_backend, ready.handle, within=15.0)
+    log = (local_backend.context.runs_root / ready.handle.run_id / "logs"
+           / f"{ready.instance_id}.log").read_text()
     assert ("idle for more than" if "IDLE" in limit else "maximum lifetime") in log
-    local_backend.terminate([instance])
+    local_backend.stop([ready.handle])
 
 
 def test_shutdown_call_stops_the_runtime(local_backend: LocalBackend, token: str) -> None:
-    [instance] = local_backend.launch([contract_spec(local_backend)])
-    local_backend.wait_ready(instance, 60.0)
-    assert instance.address
-    client = FunctionClient(instance.instance_id, instance.address, token, 10.0)
+    [ready] = start(local_backend, [contract_spec(local_backend)])
+    client = FunctionClient(ready.instance_id, ready.address, token, 10.0)
     client.shutdown("test")
     client.close()
-    wait_stopped(local_backend, instance, within=10.0)
-    local_backend.terminate([instance])
+    wait_stopped(local_backend, ready.handle, within=10.0)
+    local_backend.stop([ready.handle])
 
 
-def test_terminate_stops_the_process_group(local_backend: LocalBackend) -> None:
-    [instance] = local_backend.launch([contract_spec(local_backend)])
-    local_backend.wait_ready(instance, 60.0)
+def test_stop_stops_the_process_group(local_backend: LocalBackend) -> None:
+    [ready] = start(local_backend, [contract_spec(local_backend)])
     started = time.monotonic()
-    local_backend.terminate([instance])
+    local_backend.stop([ready.handle])
     assert time.monotonic() - started < 5.0
-    assert local_backend.status(instance) == InstanceState.STOPPED
-    assert local_backend.list_instances(None) == []
+    [seen] = local_backend.observe([ready.handle])
+    assert seen.state == InstanceState.STOPPED
+    assert local_backend.find(None) == []
 
 
 def test_runtime_refuses_to_start_without_a_token() -> None:

@@ -10,9 +10,9 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from minions import serde
-from minions.backend import Instance
 from minions.client import FunctionClient, channel_options
 from minions.config import WorkloadConfig
+from minions.placement import Ready
 from minions.protocol import LearnTask, SampleTask
 from minions.serde import content_hash, state_hash
 from minions.v1 import function_pb2 as pb
@@ -27,7 +27,7 @@ CFG = WorkloadConfig(hidden_sizes=(8,), num_envs=2, steps_per_env=16, epochs=1,
 
 
 @pytest.fixture
-def stub(runtime: Instance) -> Iterator[pb_grpc.FunctionStub]:
+def stub(runtime: Ready) -> Iterator[pb_grpc.FunctionStub]:
     assert runtime.address
     with grpc.insecure_channel(runtime.address, options=channel_options()) as channel:
         yield pb_grpc.FunctionStub(channel)
@@ -46,7 +46,7 @@ def sample_request() -> pb.SampleRequest:
     return serde.sample_request_to_proto(SampleTask(CFG, content_hash(w), w, 3, 2, 16))
 
 
-def still_serves(runtime: Instance, token: str) -> None:
+def still_serves(runtime: Ready, token: str) -> None:
     """A real Sample call succeeds: the runtime survived whatever came before."""
     assert runtime.address
     client = FunctionClient(runtime.instance_id, runtime.address, token, 30.0)
@@ -68,7 +68,7 @@ def code_of(call: object) -> grpc.StatusCode:
                                       (("authorization", "contract-token-0123456789abcdef"),)],
                          ids=["none", "wrong", "no-bearer"])
 def test_every_method_refuses_calls_without_the_token(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str, metadata: tuple) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str, metadata: tuple) -> None:
     assert runtime.address
     with grpc.insecure_channel(runtime.address) as channel:
         health = health_pb2_grpc.HealthStub(channel)
@@ -84,7 +84,7 @@ def test_every_method_refuses_calls_without_the_token(
 
 
 def test_oversized_message_is_refused_and_runtime_keeps_serving(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str) -> None:
     request = sample_request()
     request.weight_arrays.append(pb.ArrayChunk(name="pad", dtype="|u1", shape=[17 << 20],
                                                data=bytes(17 << 20)))
@@ -128,7 +128,7 @@ def malformed_samples() -> dict[str, pb.SampleRequest]:
 
 @pytest.mark.parametrize("case", list(malformed_samples()))
 def test_malformed_sample_is_refused_and_runtime_keeps_serving(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str, case: str) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str, case: str) -> None:
     request = malformed_samples()[case]
     code = code_of(lambda: stub.Sample(request, metadata=auth(token)))
     assert code in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.FAILED_PRECONDITION), case
@@ -154,7 +154,7 @@ def learn_chunks(batch_edit: object = None, header: bool = True) -> list[pb.Lear
 
 
 def test_learn_round_trip_and_malformed_batches(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str) -> None:
     reply = stub.Learn(iter(learn_chunks()), metadata=auth(token))
     assert reply.stats.samples == 32 and reply.state.hash
     bad = {
@@ -171,7 +171,7 @@ def test_learn_round_trip_and_malformed_batches(
     still_serves(runtime, token)
 
 
-def test_cached_weights_skip_the_resend(runtime: Instance, token: str) -> None:
+def test_cached_weights_skip_the_resend(runtime: Ready, token: str) -> None:
     assert runtime.address
     client = FunctionClient(runtime.instance_id, runtime.address, token, 30.0)
     w = weights()
@@ -188,7 +188,7 @@ def test_cached_weights_skip_the_resend(runtime: Instance, token: str) -> None:
 
 
 def test_client_resends_in_full_when_the_instance_lost_its_cache(
-        runtime: Instance, token: str) -> None:
+        runtime: Ready, token: str) -> None:
     assert runtime.address
     client = FunctionClient(runtime.instance_id, runtime.address, token, 30.0)
     w = weights()

@@ -28,10 +28,10 @@ import pytest
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health_pb2
 
-from minions.backend import Instance
 from minions.config import WorkloadConfig
+from minions.placement import Ready
 from minions.serde import content_hash, state_hash
-from minions.testing.backend_contract import contract_spec
+from minions.testing.backend_contract import contract_spec, start
 from minions.workload.envs import describe
 from minions.workload.policy import ActorCritic
 from minions.workload.ppo import make_optimizer
@@ -44,9 +44,10 @@ PROTO = REPO / "protos" / "minions" / "v1" / "function.proto"
 SAMPLE = "/minions.v1.Function/Sample"
 LEARN = "/minions.v1.Function/Learn"
 SHUTDOWN = "/minions.v1.Function/Shutdown"
+CONFIGURE = "/minions.v1.Function/Configure"
 CHECK = "/grpc.health.v1.Health/Check"
 WATCH = "/grpc.health.v1.Health/Watch"
-METHODS = (SAMPLE, LEARN, SHUTDOWN, CHECK, WATCH)
+METHODS = (SAMPLE, LEARN, SHUTDOWN, CONFIGURE, CHECK, WATCH)
 SERVING = health_pb2.HealthCheckResponse(
     status=health_pb2.HealthCheckResponse.SERVING).SerializeToString()
 
@@ -179,6 +180,7 @@ def valid_bodies(pb: ModuleType) -> dict[str, list[bytes]]:
     """A well-formed request for every method (for the token probes)."""
     return {SAMPLE: [sample_body(pb)], LEARN: learn_bodies(pb)[:1],
             SHUTDOWN: [pb.ShutdownRequest(reason="probe").SerializeToString()],
+            CONFIGURE: [pb.ConfigureRequest(settings_json="{}").SerializeToString()],
             CHECK: [b""], WATCH: [b""]}
 
 
@@ -186,7 +188,7 @@ def valid_bodies(pb: ModuleType) -> dict[str, list[bytes]]:
 
 
 def test_every_method_refuses_every_near_miss_of_the_token(
-        wire: ModuleType, runtime: Instance, token: str) -> None:
+        wire: ModuleType, runtime: Ready, token: str) -> None:
     assert runtime.address
     near_misses: dict[str, tuple[tuple[str, str], ...]] = {
         "missing": (),
@@ -256,7 +258,7 @@ def hold_bodiless(channel: grpc.Channel, method: str, release: threading.Event,
 
 
 def test_bodiless_calls_without_a_token_are_refused_and_stall_nothing(
-        wire: ModuleType, runtime: Instance, token: str) -> None:
+        wire: ModuleType, runtime: Ready, token: str) -> None:
     assert runtime.address
     release = threading.Event()
     channels = {m: connect(runtime.address) for m in METHODS}
@@ -299,8 +301,7 @@ def test_silent_and_trickling_calls_are_cut_by_the_server(
     call_timeout_s, stream_idle_s = 1.0, 1.0
     spec = contract_spec(local_backend, role="any", MINIONS_CALL_TIMEOUT_S=str(call_timeout_s),
                          MINIONS_STREAM_IDLE_S=str(stream_idle_s))
-    [instance] = local_backend.launch([spec])
-    instance = local_backend.wait_ready(instance, 60.0)
+    [instance] = start(local_backend, [spec])
     assert instance.address
     # The server is allowed "a few seconds" past its own limits; never the client's deadline.
     silent_bound, trickle_bound = stream_idle_s + 4.0, call_timeout_s + 10.0
@@ -377,7 +378,7 @@ def quiet_refusal(thunk: Callable[[], object], *echoes: str) -> str:
 
 
 def test_malformed_messages_are_refused_quietly_and_the_runtime_keeps_serving(
-        wire: ModuleType, runtime: Instance, token: str) -> None:
+        wire: ModuleType, runtime: Ready, token: str) -> None:
     assert runtime.address
     garbage = [b"\x0a\xff\xff\xff\xff\x0fprobe-garbage-one", b"\xff\xff\xff\xff\xffprobe-two"]
     for kind in (wire.SampleRequest, wire.LearnChunk, wire.ShutdownRequest,
@@ -441,7 +442,7 @@ def test_a_public_bind_without_tls_is_refused_at_start(tmp_path: Path, token: st
 
 
 def test_a_learner_takes_one_learn_stream_at_a_time(
-        wire: ModuleType, runtime: Instance, token: str) -> None:
+        wire: ModuleType, runtime: Ready, token: str) -> None:
     """A second Learn stream while one is being received is refused at once, so no
     caller can make a learner buffer several batches; the first is still served."""
     assert runtime.address
@@ -465,10 +466,10 @@ def test_a_learner_takes_one_learn_stream_at_a_time(
     assert reply.stats.samples == 32
 
 
-def test_the_secrets_are_not_in_the_functions_environment(runtime: Instance, token: str) -> None:
+def test_the_secrets_are_not_in_the_functions_environment(runtime: Ready, token: str) -> None:
     """The local backend hands the token over stdin, not the environment block that
     /proc/PID/environ shows for the function's whole life."""
-    pid = int(runtime.details["pid"])
+    pid = int(runtime.handle.private["pid"])
     environ = Path(f"/proc/{pid}/environ").read_bytes()
     assert token.encode() not in environ
     assert b"MINIONS_TOKEN" not in environ and b"MINIONS_SECRETS_FD=0" in environ

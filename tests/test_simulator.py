@@ -14,6 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 from minions.cli import main
 from minions.config import load_config
+from minions.errors import TraceError
 from minions.scheduling import load_scheduler
 from minions.scheduling.model import SchedulerModel, SchedulerNet, load_model
 from minions.scheduling.ppo import SchedulerPPO
@@ -25,7 +26,7 @@ from minions.scheduling.simulator import (
     terminal_bonus,
     theil_sen,
 )
-from minions.scheduling.traces import TraceError, load_traces
+from minions.scheduling.traces import load_traces
 from minions.scheduling.training import SimSource, train
 
 ACTOR_RATE, LEARNER_RATE = 1e-5, 3e-5

@@ -15,48 +15,59 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from minions.backend import BackendContext, Instance
+from minions.backend import BackendContext, LaunchSpec
 from minions.client import open_channel, wait_serving
 from minions.errors import ConfigError, LaunchError
+from minions.placement import Credentials, Ready, wait_ready
 from minions.runtime.settings import RuntimeSettings
 from minions.testing.backend_contract import (
     BackendContract,
     contract_certificate,
+    contract_credentials,
     contract_spec,
+    start,
     tiny_sample,
 )
 from minions.tls import SERVER_NAME, make_run_certificate, pinned_root
 from minions_local import LocalBackend
 
 
-def tls_backend(tmp_path: Path, token: str, run_id: str = "tls-run",
-                cert_pem: bytes | None = None) -> LocalBackend:
-    return LocalBackend(BackendContext(runs_root=tmp_path / "runs", run_id=run_id, token=token,
-                                       tls_cert=cert_pem or contract_certificate().cert_pem))
+class PublicLocalBackend(LocalBackend):
+    """The local backend declared as serving public addresses: the core (and the contract)
+    then sends its functions the run certificate's key and pins that certificate."""
+
+    serves_public = True
+
+
+def tls_backend(tmp_path: Path, run_id: str = "tls-run") -> PublicLocalBackend:
+    return PublicLocalBackend(BackendContext(runs_root=tmp_path / "runs", run_id=run_id))
 
 
 class TestLocalContractOverTLS(BackendContract):
     """The whole contract again, every call over TLS pinned to the run certificate."""
 
     @pytest.fixture
-    def backend(self, tmp_path: Path, token: str) -> Iterator[LocalBackend]:
-        backend = tls_backend(tmp_path, token)
+    def backend(self, tmp_path: Path) -> Iterator[LocalBackend]:
+        backend = tls_backend(tmp_path)
+        assert contract_credentials(backend).tls_cert == contract_certificate().cert_pem
         yield backend
-        backend.terminate(backend.list_instances(None))
+        backend.stop(backend.find(None))
 
     @pytest.fixture
-    def broken_spec(self, backend: LocalBackend):  # type: ignore[no-untyped-def]
+    def broken_spec(self, backend: LocalBackend) -> LaunchSpec:
         return contract_spec(backend, MINIONS_IDLE_LIMIT_S="not-a-number")
 
 
 @pytest.fixture
-def tls_runtime(tmp_path: Path, token: str) -> Iterator[Instance]:
-    backend = tls_backend(tmp_path, token)
-    [instance] = backend.launch([contract_spec(backend)])
+def tls_runtime(tmp_path: Path) -> Iterator[Ready]:
+    backend = tls_backend(tmp_path)
+    spec = contract_spec(backend)
+    assert spec.secrets["MINIONS_TLS_CERT"] == contract_certificate().cert_pem.decode()
     try:
-        yield backend.wait_ready(instance, 60.0)
+        [ready] = start(backend, [spec])
+        yield ready
     finally:
-        backend.terminate(backend.list_instances(None))
+        backend.stop(backend.find(None))
 
 
 def auth(token: str) -> tuple[tuple[str, str], ...]:
@@ -157,12 +168,12 @@ def test_a_root_that_could_sign_is_refused_before_any_channel_opens() -> None:
 
 
 def test_run_certificate_works_and_another_run_or_plaintext_does_not(
-        tls_runtime: Instance, runtime: Instance, token: str) -> None:
+        tls_runtime: Ready, runtime: Ready, token: str) -> None:
     assert tls_runtime.address and runtime.address
     run_pem = contract_certificate().cert_pem
     with open_channel(tls_runtime.address, run_pem) as channel:
         assert health_code(channel, token) == grpc.StatusCode.OK
-    assert tiny_sample(tls_runtime, token, run_pem) == 16
+    assert tiny_sample(tls_runtime, Credentials(token, run_pem)) == 16
     stranger = make_run_certificate("another-run", 600)
     with pytest.raises(LaunchError, match="did not answer"):
         wait_serving(tls_runtime.address, token, 1.5, tls_cert=stranger.cert_pem)
@@ -184,18 +195,18 @@ def test_another_certificate_signed_by_the_run_key_is_refused(
                                key_cert_sign=False)
     x509.load_pem_x509_certificate(impostor_pem).verify_directly_issued_by(
         x509.load_pem_x509_certificate(contract_certificate().cert_pem))
-    impostor_secrets = {
-        "MINIONS_TLS_CERT": impostor_pem.decode(),
-        "MINIONS_TLS_KEY": impostor_key.private_bytes(
+    impostor = tls_backend(tmp_path, "impostor-run")
+    impostor_settings = RuntimeSettings(
+        token=token, run_id="impostor-run", role="actor", tls_cert=impostor_pem.decode(),
+        tls_key=impostor_key.private_bytes(
             serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-            serialization.NoEncryption()).decode()}
-    spec = contract_spec(tls_backend(tmp_path, token, "impostor-run"))
-    spec = dataclasses.replace(spec, secrets={**spec.secrets, **impostor_secrets})
-    impostor = tls_backend(tmp_path, token, "impostor-run", impostor_pem)
-    [instance] = impostor.launch([spec])
+            serialization.NoEncryption()).decode())
+    spec = dataclasses.replace(contract_spec(impostor), secrets=impostor_settings.secrets())
+    handles = impostor.place([spec])
     try:
-        instance = impostor.wait_ready(instance, 60.0)      # it serves, under its own name
-        assert instance.address
+        [instance] = wait_ready(impostor, handles, 60.0,   # it serves, under its own name
+                                Credentials(token, impostor_pem))
+        assert isinstance(instance, Ready), instance
         with pytest.raises(LaunchError, match="did not answer"):
             wait_serving(instance.address, token, 1.5, tls_cert=contract_certificate().cert_pem)
         with open_channel(instance.address, contract_certificate().cert_pem) as channel:
@@ -206,7 +217,7 @@ def test_another_certificate_signed_by_the_run_key_is_refused(
         with raw_tls_channel(instance.address, old_design) as channel:
             assert health_code(channel, token) == grpc.StatusCode.OK
     finally:
-        impostor.terminate(impostor.list_instances(None))
+        impostor.stop(impostor.find(None))
 
 
 def test_half_configured_tls_is_a_config_error() -> None:

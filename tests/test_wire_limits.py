@@ -22,10 +22,10 @@ import pytest
 import torch
 
 from minions import serde
-from minions.backend import Instance
 from minions.client import channel_options
 from minions.config import MAX_POLICY_PARAMS, WorkloadConfig, load_config
 from minions.errors import ConfigError, WireError, WorkloadError
+from minions.placement import Ready
 from minions.protocol import Arrays, LearnTask, SampleTask
 from minions.runtime import functions
 from minions.runtime.functions import ActorFunction, LearnerFunction
@@ -257,7 +257,7 @@ def test_a_learner_keeps_a_few_env_descriptions(in_process: None) -> None:
 
 
 @pytest.fixture
-def stub(runtime: Instance) -> Iterator[pb_grpc.FunctionStub]:
+def stub(runtime: Ready) -> Iterator[pb_grpc.FunctionStub]:
     assert runtime.address
     with grpc.insecure_channel(runtime.address, options=channel_options()) as channel:
         yield pb_grpc.FunctionStub(channel)
@@ -296,7 +296,7 @@ def set_value(name: str, value: float, index: tuple[int, ...] | None = None
 
 
 def test_hostile_sample_requests_are_refused_and_the_runtime_keeps_serving(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str) -> None:
     huge = WorkloadConfig(hidden_sizes=(16384, 610), num_envs=2, steps_per_env=16)
     huge_json = huge.to_json()
     cases: dict[str, tuple[pb.SampleRequest, str]] = {
@@ -374,7 +374,7 @@ def edited(arrays: Arrays, edit: Callable[[Arrays], None]) -> Arrays:
 
 
 def test_hostile_learn_streams_are_refused_and_the_runtime_keeps_serving(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str) -> None:
     w, opt = learned_state(stub, token, CFG)
     moment = "actor.0.weight/exp_avg"
     f4 = np.float32
@@ -438,7 +438,7 @@ def test_hostile_learn_streams_are_refused_and_the_runtime_keeps_serving(
 
 
 def test_box_actions_are_checked_against_the_env(
-        runtime: Instance, stub: pb_grpc.FunctionStub, token: str) -> None:
+        runtime: Ready, stub: pb_grpc.FunctionStub, token: str) -> None:
     w, opt = learned_state(stub, token, BOX_CFG)  # a good Box batch passes
     for actions, message in [
         (np.zeros((16, 2), np.float32), "must be floating point shaped (steps, envs, 1)"),

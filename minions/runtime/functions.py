@@ -8,6 +8,7 @@ their content hash, so the driver can skip re-sending them.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections import OrderedDict
@@ -31,6 +32,7 @@ from minions.protocol import (
 )
 from minions.runtime.faults import FaultPlan
 from minions.serde import first_non_finite, state_hash
+from minions.wire import MAX_CALL_STEPS, MAX_ENVS
 from minions.workload.envs import (
     SpaceInfo,
     check_env_allowed,
@@ -49,8 +51,6 @@ from minions.workload.state import (
     weights_to_arrays,
 )
 
-MAX_ENVS = 4096
-MAX_STEPS_PER_CALL = 50_000_000
 POLICY_CACHE = 4
 """Policy modules a warm instance keeps (a run uses one)."""
 ENV_CACHE = 2
@@ -132,21 +132,31 @@ def check_statistics(weights: Arrays) -> None:
 
 
 class ActorFunction:
-    def __init__(self, env_modules: Sequence[str] = (), env_path: Sequence[str] = ()) -> None:
+    def __init__(self, env_modules: Sequence[str] = (), env_path: Sequence[str] = (),
+                 max_envs: int = MAX_ENVS, max_call_steps: int = MAX_CALL_STEPS) -> None:
         """`env_modules`: the only env modules calls may name, imported from the
-        installed packages or `env_path` (limit_env_imports, for the whole process)."""
+        installed packages or `env_path` (limit_env_imports, for the whole process).
+        `max_envs`, `max_call_steps`: the most a call may ask for (the runtime's
+        settings; the defaults are the wire's, which the driver knows too)."""
         self._env_modules = limit_env_imports(env_modules, env_path)
+        self.max_envs, self.max_call_steps = max_envs, max_call_steps
         self._envs: _LRU[tuple[str, int], tuple[gym.vector.VectorEnv, SpaceInfo]] = _LRU(
             ENV_CACHE, lambda entry: entry[0].close())
         self._weights = _HashCache()
         self._policies = _Policies()
 
+    def check_size(self, num_envs: int, steps_per_env: int) -> None:
+        """Refuse a Sample too big to answer before building anything for it."""
+        if not 0 < num_envs <= self.max_envs:
+            raise WireError(f"num_envs {num_envs} is outside 1..{self.max_envs} "
+                            "(MINIONS_MAX_ENVS)")
+        if not 0 < num_envs * steps_per_env <= self.max_call_steps:
+            raise WireError(f"{num_envs} x {steps_per_env} env steps is outside "
+                            f"1..{self.max_call_steps} (MINIONS_MAX_CALL_STEPS)")
+
     def sample(self, task: SampleTask) -> SampleResult:
         setup_start = time.perf_counter()
-        if not 0 < task.num_envs <= MAX_ENVS:
-            raise WireError(f"num_envs {task.num_envs} outside 1..{MAX_ENVS}")
-        if not 0 < task.num_envs * task.steps_per_env <= MAX_STEPS_PER_CALL:
-            raise WireError(f"num_envs x steps_per_env outside 1..{MAX_STEPS_PER_CALL}")
+        self.check_size(task.num_envs, task.steps_per_env)
         cfg = task.workload
         envs, space = self._vector_env(cfg.env_id, task.num_envs)
         policy = self._policies.get(cfg, space)
@@ -301,4 +311,5 @@ def warm_up(role: str) -> None:
 
 def set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
-    torch.set_num_interop_threads(1)
+    with contextlib.suppress(RuntimeError):  # settable once, before any parallel work
+        torch.set_num_interop_threads(1)

@@ -33,10 +33,10 @@ from typing import Any
 import grpc
 
 from minions.errors import WireError
+from minions.wire import TOKEN_HEADER
 
 log = logging.getLogger("minions.runtime")
 
-TOKEN_HEADER = "authorization"
 DEADLINE_MARGIN_S = 5.0
 """The server cuts a call this long after the driver's own deadline should have."""
 
@@ -169,6 +169,11 @@ class TokenInterceptor(grpc.ServerInterceptor):
         self._expected = f"Bearer {token}".encode()
         self._activity = activity
         self._watch = watch
+
+    def accept_only(self, token: str) -> None:
+        """From now on accept `token` and no other (a generic runtime's run token replaces
+        its boot token when it is configured)."""
+        self._expected = f"Bearer {token}".encode()
 
     def intercept_service(self, continuation: Callable[[Any], Any], details: Any) -> Any:
         handler = continuation(details)

@@ -5,6 +5,7 @@ The token check and the per-call bounds are in `minions.runtime.guard`.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -17,7 +18,7 @@ from typing import NoReturn
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-from minions import serde
+from minions import serde, wire
 from minions.errors import ConfigError, WireError, WorkloadError
 from minions.runtime.faults import FaultPlan
 from minions.runtime.functions import (
@@ -27,16 +28,13 @@ from minions.runtime.functions import (
     set_threads,
     warm_up,
 )
-from minions.runtime.guard import TOKEN_HEADER as TOKEN_HEADER  # re-exported for clients
-from minions.runtime.guard import Activity, CallWatch, TokenInterceptor
+from minions.runtime.guard import DEADLINE_MARGIN_S, Activity, CallWatch, TokenInterceptor
 from minions.runtime.settings import RuntimeSettings
 from minions.v1 import function_pb2 as pb
 from minions.v1 import function_pb2_grpc as pb_grpc
+from minions.wire import SERVICE_NAME
 
 log = logging.getLogger("minions.runtime")
-
-SERVICE_NAME = "minions.v1.Function"
-
 
 INTERNAL_MESSAGE = "internal error in the function; its log has the details"
 
@@ -59,30 +57,31 @@ def _abort_for(context: grpc.ServicerContext, exc: BaseException) -> NoReturn:
 
 class FunctionServicer(pb_grpc.FunctionServicer):
     def __init__(self, settings: RuntimeSettings, on_shutdown: Callable[[str], None],
-                 faults: FaultPlan | None = None) -> None:
-        self.settings = settings
-        self.faults = faults or FaultPlan()
+                 faults: FaultPlan | None = None,
+                 on_configure: Callable[[RuntimeSettings], None] | None = None) -> None:
         self._on_shutdown = on_shutdown
-        self._actor = ActorFunction(settings.env_modules, settings.env_path)
-        self._learner = LearnerFunction(settings.env_modules, settings.env_path, self.faults)
+        self._on_configure = on_configure
         self._lock = threading.Lock()  # one computation at a time: a function owns its CPUs
         self._receiving = threading.Lock()
         """Held while a Learn stream is received: one at a time, so no caller can make
         a learner buffer several batches at once."""
+        self._take(settings, faults or FaultPlan())
+
+    def _take(self, settings: RuntimeSettings, faults: FaultPlan) -> None:
+        """Serve with `settings`: at start, or once a generic runtime is configured."""
+        self.settings = settings
+        self.faults = faults
+        self._actor = ActorFunction(settings.env_modules, settings.env_path,
+                                    settings.max_envs, settings.max_call_steps)
+        self._learner = LearnerFunction(settings.env_modules, settings.env_path, self.faults)
 
     def _serves(self, role: str, context: grpc.ServicerContext) -> None:
+        if self.settings.boot_token:
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                          "this runtime has no run yet: Configure it first")
         if self.settings.role not in (role, "any"):
             context.abort(grpc.StatusCode.FAILED_PRECONDITION,
                           f"this instance is a {self.settings.role}, not a {role}")
-
-    def _check_size(self, num_envs: int, steps_per_env: int) -> None:
-        """Refuse a Sample too big to answer before building anything for it."""
-        s = self.settings
-        if not 0 < num_envs <= s.max_envs:
-            raise WireError(f"num_envs {num_envs} is outside 1..{s.max_envs} (MINIONS_MAX_ENVS)")
-        if not 0 < num_envs * steps_per_env <= s.max_call_steps:
-            raise WireError(f"{num_envs} x {steps_per_env} env steps is outside "
-                            f"1..{s.max_call_steps} (MINIONS_MAX_CALL_STEPS)")
 
     def Sample(self, request: pb.SampleRequest, context: grpc.ServicerContext
                ) -> Iterator[pb.SampleChunk]:
@@ -90,7 +89,7 @@ class FunctionServicer(pb_grpc.FunctionServicer):
         fault = self.faults.draw_call("actor")
         try:
             task = serde.sample_request_from_proto(request, self.settings.max_message_bytes)
-            self._check_size(task.num_envs, task.steps_per_env)
+            self._actor.check_size(task.num_envs, task.steps_per_env)  # before the lock
             with self._lock:
                 result = self._actor.sample(task)
         except Exception as exc:
@@ -139,6 +138,29 @@ class FunctionServicer(pb_grpc.FunctionServicer):
         self._on_shutdown(f"Shutdown call: {request.reason or 'no reason given'}")
         return pb.ShutdownReply()
 
+    def Configure(self, request: pb.ConfigureRequest, context: grpc.ServicerContext
+                  ) -> pb.ConfigureReply:
+        """Take the run's settings, once (the guard let it in with the boot token)."""
+        with self._lock:
+            if not self.settings.boot_token:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                              "this runtime is configured already")
+            try:
+                variables = json.loads(request.settings_json)
+                if not (isinstance(variables, dict) and all(
+                        isinstance(k, str) and isinstance(v, str) for k, v in variables.items())):
+                    raise WireError("settings_json must be one JSON object of strings")
+                run = self.settings.configured(variables)
+            except (ValueError, RecursionError):
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, "settings_json is not JSON")
+            except (WireError, ConfigError) as exc:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+            self._take(run, FaultPlan.from_env(run.faults, run.instance_id))
+            if self._on_configure is not None:
+                self._on_configure(run)
+        log.info("configured for run %s as %s", run.run_id, run.role)
+        return pb.ConfigureReply(role=run.role)
+
 
 MAX_CONNECTION_IDLE_S = 120.0
 """A connection with no call for this long is closed (the driver's channel reconnects)."""
@@ -149,11 +171,11 @@ KEEPALIVE_S, KEEPALIVE_TIMEOUT_S = 60.0, 20.0
 
 
 def server_options(settings: RuntimeSettings) -> list[tuple[str, int]]:
-    """gRPC server options: message limits, and bounds on what a connection may hold."""
+    """gRPC server options: message limits (`minions.wire`, as the settings set them), and
+    bounds on what a connection may hold."""
     ms = 1000
     return [
-        ("grpc.max_receive_message_length", settings.max_message_bytes),
-        ("grpc.max_send_message_length", settings.max_reply_bytes),
+        *wire.message_options(settings.max_message_bytes, settings.max_reply_bytes),
         ("grpc.so_reuseport", 0),
         ("grpc.max_concurrent_streams", settings.workers * 4),
         ("grpc.max_connection_idle_ms", int(MAX_CONNECTION_IDLE_S * ms)),
@@ -178,13 +200,15 @@ class Runtime:
         warm_up(settings.role)
         self.watch = CallWatch(settings.call_timeout_s, settings.stream_idle_s,
                                max_calls=settings.workers * 4)
+        self.guard = TokenInterceptor(settings.token or settings.boot_token, self.activity,
+                                      self.watch)
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=settings.workers),
-            interceptors=[TokenInterceptor(settings.token, self.activity, self.watch)],
+            interceptors=[self.guard],
             options=server_options(settings),
         )
-        pb_grpc.add_FunctionServicer_to_server(FunctionServicer(settings, self.stop, faults),
-                                               self.server)
+        pb_grpc.add_FunctionServicer_to_server(
+            FunctionServicer(settings, self.stop, faults, self._configured), self.server)
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         bind = f"{settings.host}:{settings.port}"
@@ -213,9 +237,17 @@ class Runtime:
         log.info("serving %s on %s:%d", self.settings.role, self.settings.host, self.port)
         threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
 
+    def _configured(self, run: RuntimeSettings) -> None:
+        """A generic runtime took its run: only the run's token from now on, its limits."""
+        self.guard.accept_only(run.token)
+        self.watch.call_timeout_s = run.call_timeout_s + DEADLINE_MARGIN_S
+        self.watch.stream_idle_s = run.stream_idle_s
+        set_threads(run.threads)
+        self.settings = run
+
     def _watchdog(self) -> None:
-        s = self.settings
         while not self._stopped.wait(0.5):
+            s = self.settings  # a Configure call may bring other limits
             if time.monotonic() - self.started > s.max_lifetime_s:
                 self.stop(f"maximum lifetime of {s.max_lifetime_s:g} s reached")
             elif self.activity.idle_for() > s.idle_limit_s:

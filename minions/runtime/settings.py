@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from minions import wire
 from minions.errors import ConfigError
 
-MiB = 1 << 20
-
-
-SECRET_VARIABLES = ("MINIONS_TOKEN", "MINIONS_TLS_KEY")
+SECRET_VARIABLES = ("MINIONS_TOKEN", "MINIONS_TLS_KEY", "MINIONS_BOOT_TOKEN")
 """Removed from the process environment once read: no env code or child process sees them."""
 SECRETS_FD_VARIABLE = "MINIONS_SECRETS_FD"
 """A file descriptor (the local backend: stdin) to read the secrets from as one JSON object,
@@ -41,7 +40,8 @@ def read_secrets(env: Mapping[str, str]) -> dict[str, str]:
 @dataclass(frozen=True)
 class RuntimeSettings:
     token: str
-    """The run's token; every call must carry it (MINIONS_TOKEN)."""
+    """The run's token; every call must carry it (MINIONS_TOKEN). Empty in a generic
+    runtime, until its Configure call brings it."""
     run_id: str = ""
     instance_id: str = ""
     role: str = "actor"
@@ -59,15 +59,15 @@ class RuntimeSettings:
     """torch threads: the function's CPU share (MINIONS_THREADS)."""
     idle_limit_s: float = 180.0
     max_lifetime_s: float = 7200.0
-    max_message_bytes: int = 16 * MiB
+    max_message_bytes: int = wire.MAX_MESSAGE_BYTES
     """Largest single gRPC message accepted (a 1 MiB chunk, or a Sample request with weights)."""
-    max_reply_bytes: int = 256 * MiB
+    max_reply_bytes: int = wire.MAX_REPLY_BYTES
     """Largest single reply sent (a Learn reply carries weights and optimizer state)."""
-    max_batch_bytes: int = 4096 * MiB
+    max_batch_bytes: int = wire.MAX_BATCH_BYTES
     """Largest Learn batch accepted, summed over all its arrays."""
-    max_envs: int = 1024
+    max_envs: int = wire.MAX_ENVS
     """Most environments one Sample call may ask for (MINIONS_MAX_ENVS)."""
-    max_call_steps: int = 4_000_000
+    max_call_steps: int = wire.MAX_CALL_STEPS
     """Most env steps one Sample call may ask for (MINIONS_MAX_CALL_STEPS)."""
     workers: int = 4
     call_timeout_s: float = 60.0
@@ -83,15 +83,29 @@ class RuntimeSettings:
     env_path: tuple[str, ...] = ()
     """Folders the driver found those modules in (MINIONS_ENV_PATH, os.pathsep-separated),
     searched for their top-level packages only."""
+    boot_token: str = ""
+    """A generic runtime's one-time token (MINIONS_BOOT_TOKEN, instead of MINIONS_TOKEN):
+    it accepts only Configure with it, which brings the run's settings and token."""
     tls_cert: str = ""
     tls_key: str = ""
     """PEM certificate and key (MINIONS_TLS_CERT / MINIONS_TLS_KEY): serve TLS, not plaintext."""
 
+    def to_env(self) -> dict[str, str]:
+        """The plain variables for a runtime launched with these settings (see `to_env`)."""
+        return to_env(self)
+
+    def secrets(self) -> dict[str, str]:
+        return secrets(self)
+
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> RuntimeSettings:
         env = os.environ if env is None else env
-        token = env.get("MINIONS_TOKEN", "")
-        if len(token) < 16:
+        token, boot_token = env.get("MINIONS_TOKEN", ""), env.get("MINIONS_BOOT_TOKEN", "")
+        if token and boot_token:
+            raise ConfigError("MINIONS_BOOT_TOKEN", "and MINIONS_TOKEN are both set",
+                              "a generic runtime gets only the boot token; its run's token "
+                              "comes with Configure")
+        if len(token or boot_token) < 16:
             raise ConfigError("MINIONS_TOKEN", "is missing or shorter than 16 characters",
                               "the driver sets it; a runtime never serves without a token")
         tls_cert, tls_key = env.get("MINIONS_TLS_CERT", ""), env.get("MINIONS_TLS_KEY", "")
@@ -103,7 +117,7 @@ class RuntimeSettings:
             raise ConfigError("MINIONS_HOST", f"{host!r} is not a loopback address and the "
                               "runtime has no TLS certificate",
                               "bind 127.0.0.1, or set MINIONS_TLS_CERT and MINIONS_TLS_KEY")
-        role = env.get("MINIONS_ROLE", "actor")
+        role = env.get("MINIONS_ROLE", "any" if boot_token else "actor")
         if role not in ("actor", "learner", "any"):
             raise ConfigError("MINIONS_ROLE", f"{role!r} is not actor, learner or any")
 
@@ -137,19 +151,76 @@ class RuntimeSettings:
             threads=max(1, int(number("MINIONS_THREADS", 1, int))),
             idle_limit_s=number("MINIONS_IDLE_LIMIT_S", 180.0),
             max_lifetime_s=number("MINIONS_MAX_LIFETIME_S", 7200.0),
-            max_message_bytes=int(number("MINIONS_MAX_MESSAGE_BYTES", 16 * MiB, int)),
-            max_reply_bytes=int(number("MINIONS_MAX_REPLY_BYTES", 256 * MiB, int)),
-            max_batch_bytes=int(number("MINIONS_MAX_BATCH_BYTES", 4096 * MiB, int)),
-            max_envs=int(number("MINIONS_MAX_ENVS", 1024, int)),
-            max_call_steps=int(number("MINIONS_MAX_CALL_STEPS", 4_000_000, int)),
+            max_message_bytes=int(number("MINIONS_MAX_MESSAGE_BYTES", wire.MAX_MESSAGE_BYTES,
+                                         int)),
+            max_reply_bytes=int(number("MINIONS_MAX_REPLY_BYTES", wire.MAX_REPLY_BYTES, int)),
+            max_batch_bytes=int(number("MINIONS_MAX_BATCH_BYTES", wire.MAX_BATCH_BYTES, int)),
+            max_envs=int(number("MINIONS_MAX_ENVS", wire.MAX_ENVS, int)),
+            max_call_steps=int(number("MINIONS_MAX_CALL_STEPS", wire.MAX_CALL_STEPS, int)),
             call_timeout_s=positive("MINIONS_CALL_TIMEOUT_S", 60.0),
             stream_idle_s=positive("MINIONS_STREAM_IDLE_S", 30.0),
             faults=env.get("MINIONS_FAULTS", ""),
             env_modules=tuple(m for m in env.get("MINIONS_ENV_MODULES", "").split(",") if m),
             env_path=tuple(p for p in env.get("MINIONS_ENV_PATH", "").split(os.pathsep) if p),
+            boot_token=boot_token,
             tls_cert=tls_cert,
             tls_key=tls_key,
         )
+
+    def configured(self, variables: Mapping[str, str]) -> RuntimeSettings:
+        """The run's settings a generic runtime takes from its Configure call: the
+        run's variables, with where it listens and its TLS pair kept as started."""
+        unknown = sorted(set(variables) - set(_PLAIN.values()) - {"MINIONS_TOKEN"})
+        if unknown:
+            raise ConfigError(unknown[0], "cannot be set by Configure",
+                              f"send only {', '.join(sorted(_PLAIN.values()))} and MINIONS_TOKEN")
+        started = {"MINIONS_HOST": self.host, "MINIONS_TLS_CERT": self.tls_cert,
+                   "MINIONS_TLS_KEY": self.tls_key}
+        run = RuntimeSettings.from_env({**variables, **started})
+        return dataclasses.replace(run, port=self.port, port_file=self.port_file,
+                                   port_fd=-1, instance_id=self.instance_id or run.instance_id)
+
+
+_PLAIN = {
+    "run_id": "MINIONS_RUN_ID", "instance_id": "MINIONS_INSTANCE_ID", "role": "MINIONS_ROLE",
+    "threads": "MINIONS_THREADS", "idle_limit_s": "MINIONS_IDLE_LIMIT_S",
+    "max_lifetime_s": "MINIONS_MAX_LIFETIME_S", "max_message_bytes": "MINIONS_MAX_MESSAGE_BYTES",
+    "max_reply_bytes": "MINIONS_MAX_REPLY_BYTES", "max_batch_bytes": "MINIONS_MAX_BATCH_BYTES",
+    "max_envs": "MINIONS_MAX_ENVS", "max_call_steps": "MINIONS_MAX_CALL_STEPS",
+    "call_timeout_s": "MINIONS_CALL_TIMEOUT_S", "stream_idle_s": "MINIONS_STREAM_IDLE_S",
+    "faults": "MINIONS_FAULTS", "env_modules": "MINIONS_ENV_MODULES",
+    "env_path": "MINIONS_ENV_PATH",
+}
+"""The settings the core sends as plain variables (`RuntimeSettings.to_env`). The rest are
+secrets (`secrets()`) or the backend's: where the runtime listens (MINIONS_HOST, MINIONS_PORT,
+and how it reports a port it picked: MINIONS_PORT_FD, MINIONS_PORT_FILE)."""
+
+
+def _as_variable(name: str, value: object) -> str:
+    if isinstance(value, tuple):
+        return (os.pathsep if name == "env_path" else ",").join(value)
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def to_env(settings: RuntimeSettings) -> dict[str, str]:
+    """The plain MINIONS_* variables that make a runtime's `from_env` give back `settings`
+    (with `secrets(settings)` and the backend's listen address); empty values are left out."""
+    out = {}
+    for name, variable in _PLAIN.items():
+        text = _as_variable(name, getattr(settings, name))
+        if text:
+            out[variable] = text
+    return out
+
+
+def secrets(settings: RuntimeSettings) -> dict[str, str]:
+    """The secret variables: the token (a generic runtime's boot token), and the TLS pair
+    when the runtime serves TLS."""
+    out = ({"MINIONS_BOOT_TOKEN": settings.boot_token} if settings.boot_token
+           else {"MINIONS_TOKEN": settings.token})
+    if settings.tls_cert:
+        out |= {"MINIONS_TLS_CERT": settings.tls_cert, "MINIONS_TLS_KEY": settings.tls_key}
+    return out
 
 
 def is_loopback(host: str) -> bool:

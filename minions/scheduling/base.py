@@ -5,11 +5,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from minions import plugins
-from minions.config import RunConfig
+from minions.config import RunConfig, plugin_options
+from minions.errors import ConfigError, PluginNotFoundError
 
 
 @dataclass(frozen=True)
@@ -29,19 +31,30 @@ class RoundState:
     round_time: float
     budget_left: float
     max_actors: int
+    """I_max of this round: the config's, cut to what the backend's quotas allow. The
+    only I_max a scheduler may use (`clip`), never `run.max_actors`."""
 
 
 class Scheduler(ABC):
     """Picks I_k in [1, I_max] from the round state.
 
     `target` is the run's target reward J (None when the run has none).
+    `options` is an instance of `Options`, built from the `[scheduler.NAME]`
+    table by `load_scheduler` (its defaults when not given).
     """
 
     name: str = ""
+    Options: ClassVar[type[Any] | None] = None
+    """The dataclass of the `[scheduler.NAME]` table (fields made with
+    `minions.config.opt`); None: the scheduler takes no options."""
 
-    def __init__(self, run: RunConfig, target: float | None = None) -> None:
+    def __init__(self, run: RunConfig, target: float | None = None,
+                 options: Any = None) -> None:
         self.run = run
         self.target = target
+        if options is None:  # built directly, not by load_scheduler: the defaults
+            options = scheduler_options(type(self), self.name or type(self).__name__, {})
+        self.options: Any = options
 
     @abstractmethod
     def decide(self, state: RoundState) -> int: ...
@@ -59,10 +72,32 @@ class Scheduler(ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None:  # noqa: B027 (stateless default)
         """Restore `state_dict()` when a run is resumed."""
 
-    def clip(self, actors: int) -> int:
-        return max(1, min(self.run.max_actors, int(actors)))
+    @staticmethod
+    def clip(actors: int, state: RoundState) -> int:
+        """`actors` in [1, I_max of `state`]."""
+        return max(1, min(state.max_actors, int(actors)))
 
 
-def load_scheduler(name: str, run: RunConfig, target: float | None = None) -> Scheduler:
+def scheduler_options(cls: type[Scheduler], name: str, table: Mapping[str, Any]) -> Any:
+    """`cls.Options` built from the `[scheduler.NAME]` table `table` (None when the
+    scheduler takes no options, which refuses any table with keys)."""
+    section = f"scheduler.{name}"
+    if cls.Options is None:
+        if table:
+            raise ConfigError(section, f"sets {', '.join(sorted(table))}, but scheduler "
+                              f"{name!r} takes no options",
+                              f"remove the [{section}] table and its --scheduler-option flags")
+        return None
+    if not dataclasses.is_dataclass(cls.Options):
+        raise PluginNotFoundError(f"scheduler {name!r} ({cls.__qualname__}) declares Options "
+                                  f"{cls.Options!r}, which is not a dataclass; its "
+                                  "distribution must declare a dataclass (or None)")
+    return plugin_options(cls.Options, section, table)
+
+
+def load_scheduler(name: str, run: RunConfig, target: float | None = None,
+                   options: Mapping[str, Any] | None = None) -> Scheduler:
+    """Scheduler plugin `name` with the `[scheduler.NAME]` table `options`
+    (`Config.scheduler_options`), checked against the scheduler's Options."""
     cls = plugins.load(plugins.SCHEDULERS, name, Scheduler)
-    return cls(run, target)
+    return cls(run, target, scheduler_options(cls, name, options or {}))

@@ -1,4 +1,8 @@
-"""The paper's baseline schedules: fixed, max, increase / decrease (Fig. 2), adapt."""
+"""The paper's baseline schedules: fixed, max, increase / decrease (Fig. 2), adapt.
+
+I_max is always the round state's (`state.max_actors`), which a backend quota
+may have cut below the config's `max_actors`.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from typing import Any
 
 from minions.config import RunConfig
 from minions.scheduling.base import RoundState, Scheduler
+from minions.scheduling.options import AdaptOptions, StepOptions
 
 
 class FixedScheduler(Scheduler):
@@ -15,7 +20,7 @@ class FixedScheduler(Scheduler):
     name = "fixed"
 
     def decide(self, state: RoundState) -> int:
-        return self.clip(self.run.actors)
+        return self.clip(self.run.actors, state)
 
 
 class MaxScheduler(Scheduler):
@@ -24,22 +29,26 @@ class MaxScheduler(Scheduler):
     name = "max"
 
     def decide(self, state: RoundState) -> int:
-        return self.clip(self.run.max_actors)
+        return self.clip(state.max_actors, state)
 
 
 class IncreaseScheduler(Scheduler):
-    """Start at `--actors`; add `--schedule-step` every `--schedule-every` rounds (Fig. 2)."""
+    """Start at `--actors`; add `step` actors every `every` rounds (Fig. 2;
+    `[scheduler.increase]`)."""
 
     name = "increase"
+    Options = StepOptions
+    options: StepOptions
     direction = 1
 
     def decide(self, state: RoundState) -> int:
-        changes = state.round // self.run.schedule_every  # state.round is the previous round
-        return self.clip(self.run.actors + self.direction * changes * self.run.schedule_step)
+        changes = state.round // self.options.every  # state.round is the previous round
+        return self.clip(self.run.actors + self.direction * changes * self.options.step, state)
 
 
 class DecreaseScheduler(IncreaseScheduler):
-    """Start at `--actors`; remove `--schedule-step` every `--schedule-every` rounds (Fig. 2)."""
+    """Start at `--actors`; remove `step` actors every `every` rounds (Fig. 2;
+    `[scheduler.decrease]`)."""
 
     name = "decrease"
     direction = -1
@@ -48,26 +57,29 @@ class DecreaseScheduler(IncreaseScheduler):
 class AdaptScheduler(Scheduler):
     """MinionsRL-Adapt: I_k = clip(1, (Ĵ_k / J) * I_max, I_max).
 
-    Ĵ_k is the mean reward of the last `--adapt-window` rounds (the paper's
-    n = 5). Without a positive target there is nothing to adapt to, so it
-    uses I_max.
+    Ĵ_k is the mean reward of the last `window` rounds (`[scheduler.adapt]`,
+    the paper's n = 5). Without a positive target there is nothing to adapt
+    to, so it uses I_max.
     """
 
     name = "adapt"
+    Options = AdaptOptions
+    options: AdaptOptions
 
-    def __init__(self, run: RunConfig, target: float | None = None) -> None:
-        super().__init__(run, target)
-        self.rewards: deque[float] = deque(maxlen=run.adapt_window)
+    def __init__(self, run: RunConfig, target: float | None = None,
+                 options: AdaptOptions | None = None) -> None:
+        super().__init__(run, target, options)
+        self.rewards: deque[float] = deque(maxlen=self.options.window)
 
     def decide(self, state: RoundState) -> int:
         if state.round > 0:
             self.rewards.append(state.reward)
         if not self.target or self.target <= 0:
-            return self.clip(self.run.max_actors)
+            return self.clip(state.max_actors, state)
         if not self.rewards:
             return 1
         mean = sum(self.rewards) / len(self.rewards)
-        return self.clip(round(mean / self.target * self.run.max_actors))
+        return self.clip(round(mean / self.target * state.max_actors), state)
 
     def state_dict(self) -> dict[str, Any]:
         return {"rewards": list(self.rewards)}

@@ -1,8 +1,9 @@
 """The paper's learned scheduler (`--scheduler minions`): a PPO policy picks I_k.
 
-At deploy time it takes the most likely action (argmax) unless
-`--scheduler-sample` asks it to sample. Its action is always in
-[1, I_max]; the trainer then cuts it to what the budget allows.
+Its options are `[scheduler.minions]`: `model` (the model file) and `sample`.
+At deploy time it takes the most likely action (argmax) unless `sample`
+(`--scheduler-sample`) asks it to sample. Its action is always in [1, I_max
+of the round state]; the trainer then cuts it to what the budget allows.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from minions.config import RunConfig
 from minions.errors import ConfigError
 from minions.scheduling.base import RoundState, Scheduler
 from minions.scheduling.model import SchedulerModel, load_model
+from minions.scheduling.options import LearnedOptions
 
 
 def observe(model: SchedulerModel, state: RoundState, run: RunConfig,
@@ -23,22 +25,26 @@ def observe(model: SchedulerModel, state: RoundState, run: RunConfig,
 
 class LearnedScheduler(Scheduler):
     name = "minions"
+    Options = LearnedOptions
+    options: LearnedOptions
 
     def __init__(self, run: RunConfig, target: float | None = None,
+                 options: LearnedOptions | None = None,
                  model: SchedulerModel | None = None) -> None:
-        super().__init__(run, target)
+        super().__init__(run, target, options)
         if model is None:
-            if not run.scheduler_model:
-                raise ConfigError("run.scheduler_model", "is required by --scheduler minions",
-                                  "give --scheduler-model PATH (a best.pt written by "
-                                  "`minions scheduler train`)")
-            model = load_model(run.scheduler_model, run.max_actors)
+            if not self.options.model:
+                raise ConfigError("scheduler.minions.model", "is required by --scheduler minions",
+                                  "give --scheduler-option model=PATH (or --scheduler-model "
+                                  "PATH), a best.pt written by `minions scheduler train`")
+            # the model's actions are the config's I_max; a quota cut only clips them
+            model = load_model(self.options.model, run.max_actors)
         elif model.max_actors != run.max_actors:
             raise ConfigError("run.max_actors", f"{run.max_actors} differs from the model's "
                               f"I_max ({model.max_actors})",
                               f"run with --max-actors {model.max_actors}")
         self.model = model
-        self.sample = run.scheduler_sample
+        self.sample = self.options.sample
         self.generator = torch.Generator().manual_seed(run.seed)
 
     def decide(self, state: RoundState) -> int:
@@ -49,4 +55,4 @@ class LearnedScheduler(Scheduler):
                 index = int(torch.multinomial(dist.probs, 1, generator=self.generator))
             else:
                 index = int(torch.argmax(dist.logits))
-        return self.clip(index + 1)
+        return self.clip(index + 1, state)

@@ -23,20 +23,11 @@ from torch import nn
 
 from minions.errors import ConfigError
 from minions.scheduling.features import N_FEATURES, FeatureScaling
+from minions.workload.policy import mlp
 
 FORMAT = "minions-scheduler"
 VERSION = 1
 HIDDEN = (64, 64)
-
-
-def mlp(inputs: int, outputs: int, hidden: tuple[int, ...] = HIDDEN) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    width = inputs
-    for h in hidden:
-        layers += [nn.Linear(width, h), nn.Tanh()]
-        width = h
-    layers.append(nn.Linear(width, outputs))
-    return nn.Sequential(*layers)
 
 
 class SchedulerNet(nn.Module):
@@ -45,13 +36,9 @@ class SchedulerNet(nn.Module):
     def __init__(self, max_actors: int, hidden: tuple[int, ...] = HIDDEN) -> None:
         super().__init__()
         self.max_actors = max_actors
-        self.policy = mlp(N_FEATURES, max_actors, hidden)
-        self.critic = mlp(N_FEATURES, 1, hidden)
-        with torch.no_grad():  # a near-uniform first policy, as PPO implementations start
-            last = self.policy[-1]
-            assert isinstance(last, nn.Linear)
-            last.weight.mul_(0.01)
-            last.bias.zero_()
+        # orthogonal init, the policy's head at gain 0.01: a near-uniform first policy
+        self.policy = mlp(N_FEATURES, hidden, max_actors, out_gain=0.01)
+        self.critic = mlp(N_FEATURES, hidden, 1, out_gain=1.0)
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Categorical:
         return torch.distributions.Categorical(logits=self.policy(obs))
@@ -97,7 +84,7 @@ def save_model(model: SchedulerModel, path: Path) -> None:
 
 
 def load_model(path: Path | str, max_actors: int | None = None,
-               field_name: str = "run.scheduler_model") -> SchedulerModel:
+               field_name: str = "scheduler.minions.model") -> SchedulerModel:
     """Load a model file; refuse one of another format, version or I_max.
 
     Errors are ConfigError naming `field_name`, what is wrong and the fix.

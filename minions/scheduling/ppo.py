@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from minions.scheduling.model import SchedulerModel
+from minions.workload.gae import gae
 from minions.workload.normalize import RunningMeanStd
 
 
@@ -49,18 +50,6 @@ class Episode:
     @property
     def total_reward(self) -> float:
         return float(sum(self.rewards))
-
-
-def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np.ndarray:
-    """Advantages of one episode that ended (no bootstrap after its last step)."""
-    adv = np.zeros_like(rewards)
-    running = 0.0
-    for t in reversed(range(len(rewards))):
-        next_value = values[t + 1] if t + 1 < len(rewards) else 0.0
-        delta = rewards[t] + gamma * next_value - values[t]
-        running = delta + gamma * lam * running
-        adv[t] = running
-    return adv
 
 
 class SchedulerPPO:
@@ -105,9 +94,13 @@ class SchedulerPPO:
         adv_parts, ret_parts, start = [], [], 0
         for e in episodes:
             v = values[start:start + len(e.actions)]
-            a = gae(np.asarray(e.rewards, np.float64) / scale, v, s.gamma, s.gae_lambda)
-            adv_parts.append(a)
-            ret_parts.append(a + v)
+            rewards = np.asarray(e.rewards, np.float64)[:, None] / scale   # one env column
+            ended = np.zeros(rewards.shape, np.bool_)
+            ended[-1] = True   # an episode is a whole run: nothing to bootstrap after it
+            a, ret = gae(rewards, v[:, None], ended, np.zeros(1, np.float32),
+                         s.gamma, s.gae_lambda)
+            adv_parts.append(a[:, 0])
+            ret_parts.append(ret[:, 0])
             start += len(e.actions)
         advantages = torch.tensor(np.concatenate(adv_parts), dtype=torch.float32)
         returns = torch.tensor(np.concatenate(ret_parts), dtype=torch.float32)

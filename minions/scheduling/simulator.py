@@ -31,9 +31,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from minions.errors import TraceError
 from minions.scheduling.base import RoundState, Scheduler
 from minions.scheduling.features import CLIP, N_FEATURES, FeatureScaling
-from minions.scheduling.traces import Trace, TraceError
+from minions.scheduling.traces import Trace
 
 LOGIT_EPS = 1e-3
 MARGINS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2)

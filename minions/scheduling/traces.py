@@ -15,14 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from minions.errors import MinionsError
+from minions.errors import TraceError
 
 SHIPPED = Path(__file__).parent / "traces"
 RUN_FILES = ("metrics.jsonl", "summary.json", "config.json", "ledger.jsonl")
-
-
-class TraceError(MinionsError):
-    """A folder of recorded runs is missing or unusable."""
 
 
 @dataclass(frozen=True)

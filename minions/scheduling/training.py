@@ -97,7 +97,7 @@ class _TrainingScheduler(Scheduler):
         obs = observe(self.agent.model, state, self.run, self.target)
         action, logp = self.agent.act(obs, self.greedy)
         self.episode.record(obs, action, logp)
-        return self.clip(action + 1)
+        return self.clip(action + 1, state)
 
 
 class RealSource:

@@ -1,6 +1,6 @@
 """Message fuzzing for the runtime: raw bytes and hostile well-formed messages.
 
-Used by tests/test_fuzz.py (hundreds of messages) and bench/fuzz.py
+Used by tests/test_fuzz.py (hundreds of messages) and `bench/reliability.py fuzz`
 (10,000+). Calls go through a generic gRPC channel with identity
 serializers, so the runtime's own parser sees exactly the bytes generated.
 """

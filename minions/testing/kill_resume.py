@@ -1,6 +1,6 @@
 """Kill a real driver with SIGKILL, resume it, and compare with an unkilled run.
 
-Used by tests/test_resume.py (a few kills) and bench/resume_kills.py (many,
+Used by tests/test_resume.py (a few kills) and `bench/reliability.py kills` (many,
 at random points). Each run is the real `minions deploy` in a subprocess.
 """
 

@@ -49,6 +49,11 @@ class FunctionStub:
                 request_serializer=minions_dot_v1_dot_function__pb2.ShutdownRequest.SerializeToString,
                 response_deserializer=minions_dot_v1_dot_function__pb2.ShutdownReply.FromString,
                 _registered_method=True)
+        self.Configure = channel.unary_unary(
+                '/minions.v1.Function/Configure',
+                request_serializer=minions_dot_v1_dot_function__pb2.ConfigureRequest.SerializeToString,
+                response_deserializer=minions_dot_v1_dot_function__pb2.ConfigureReply.FromString,
+                _registered_method=True)
 
 
 class FunctionServicer:
@@ -76,6 +81,15 @@ class FunctionServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Configure(self, request, context):
+        """A generic runtime (started with a boot token and no run) takes its run's
+        configuration, once: called with the boot token, after which only the
+        run's token is accepted. Lets a pool start instances before a run exists.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_FunctionServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -93,6 +107,11 @@ def add_FunctionServicer_to_server(servicer, server):
                     servicer.Shutdown,
                     request_deserializer=minions_dot_v1_dot_function__pb2.ShutdownRequest.FromString,
                     response_serializer=minions_dot_v1_dot_function__pb2.ShutdownReply.SerializeToString,
+            ),
+            'Configure': grpc.unary_unary_rpc_method_handler(
+                    servicer.Configure,
+                    request_deserializer=minions_dot_v1_dot_function__pb2.ConfigureRequest.FromString,
+                    response_serializer=minions_dot_v1_dot_function__pb2.ConfigureReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -176,6 +195,33 @@ class Function:
             '/minions.v1.Function/Shutdown',
             minions_dot_v1_dot_function__pb2.ShutdownRequest.SerializeToString,
             minions_dot_v1_dot_function__pb2.ShutdownReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Configure(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/minions.v1.Function/Configure',
+            minions_dot_v1_dot_function__pb2.ConfigureRequest.SerializeToString,
+            minions_dot_v1_dot_function__pb2.ConfigureReply.FromString,
             options,
             channel_credentials,
             insecure,

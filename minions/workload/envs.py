@@ -177,13 +177,11 @@ def check_env_allowed(env_id: str, allowed: Collection[str]) -> None:
                 "the driver with this env id and it passes the module to its functions")
 
 
-def function_settings(env_id: str) -> dict[str, str]:
-    """The runtime settings that let a function import `env_id`'s module, and only it:
-    MINIONS_ENV_MODULES, and MINIONS_ENV_PATH with the folders this process found
-    their top-level packages in (none for a registered id)."""
+def env_access(env_id: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """What lets a function import `env_id`'s module, and only it: the modules
+    (MINIONS_ENV_MODULES) and the folders this process found their top-level
+    packages in (MINIONS_ENV_PATH); both empty for a registered id."""
     modules = env_modules(env_id)
-    if not modules:
-        return {}
     folders: dict[str, None] = {}
     for top in dict.fromkeys(_top(m) for m in modules):
         try:
@@ -196,6 +194,14 @@ def function_settings(env_id: str) -> dict[str, str]:
             folders.update((str(Path(p).parent), None) for p in spec.submodule_search_locations)
         elif spec.has_location and spec.origin:
             folders[str(Path(spec.origin).parent)] = None
+    return modules, tuple(folders)
+
+
+def function_settings(env_id: str) -> dict[str, str]:
+    """`env_access` as the runtime's variables (none for a registered id)."""
+    modules, folders = env_access(env_id)
+    if not modules:
+        return {}
     return {"MINIONS_ENV_MODULES": ",".join(modules),
             "MINIONS_ENV_PATH": os.pathsep.join(folders)}
 

@@ -5,9 +5,9 @@ observations (uint8, e.g. Atari's 4 x 84 x 84 frame stack): two CNNs of
 the paper's shape, three conv layers with 8x8, 4x4 and 11x11 kernels and
 ReLU (RLlib's default filters for 84x84 input, which the paper used).
 
-Sampling avoids torch.distributions (its argument validation costs more
-than the forward pass); log-probabilities, entropies and KLs are written
-out for the two action kinds.
+No torch.distributions (its argument validation costs more than the
+forward pass): log-probabilities, entropies and KLs are written out for
+the two action kinds. Sampling is minions.workload.rollout.sample's.
 """
 
 from __future__ import annotations
@@ -28,6 +28,9 @@ OBS_CLIP = 10.0
 
 
 def mlp(inputs: int, hidden: tuple[int, ...], outputs: int, out_gain: float) -> nn.Sequential:
+    """Linear layers with tanh between, orthogonally initialised as in CleanRL's PPO
+    (gain sqrt(2); the output layer `out_gain`, 0.01 for a policy head so the first
+    policy is near uniform). The workload's networks and the learned scheduler's."""
     layers: list[nn.Module] = []
     width = inputs
     for h in hidden:
@@ -185,21 +188,6 @@ class ActorCritic(nn.Module):
     def dist_params(self, obs: torch.Tensor) -> torch.Tensor:
         """Logits (Discrete) or means (Box) of the action distribution."""
         return self.actor(self.features(obs))
-
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample actions; return (actions, log-probabilities, values)."""
-        x = self.features(obs)
-        params = self.actor(x)
-        if self.discrete:
-            log_probs = torch.log_softmax(params, dim=-1)
-            actions = torch.multinomial(log_probs.exp(), 1).squeeze(-1)
-            logp = log_probs.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-        else:
-            noise = torch.randn_like(params)
-            actions = params + noise * self.log_std.exp()
-            logp = -0.5 * (noise.square() + LOG_2PI).sum(-1) - self.log_std.sum()
-        return actions, logp, self.critic(x).squeeze(-1)
 
     def evaluate(
         self, obs: torch.Tensor, actions: torch.Tensor

@@ -1,4 +1,4 @@
-"""Learner side: GAE and the PPO update, in the paper's (and CleanRL's) words."""
+"""Learner side: the PPO update, in the paper's (and CleanRL's) words."""
 
 from __future__ import annotations
 
@@ -10,33 +10,8 @@ import torch
 from torch import nn
 
 from minions.config import WorkloadConfig
+from minions.workload.gae import gae
 from minions.workload.policy import ActorCritic
-
-
-def gae(
-    rewards: np.ndarray,
-    values: np.ndarray,
-    dones: np.ndarray,
-    last_values: np.ndarray,
-    gamma: float,
-    lam: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Generalised advantage estimation over arrays shaped (steps, envs).
-
-    `dones[t]` marks that the episode ended with the transition at t, so
-    nothing is bootstrapped across it; `last_values` is V of the observation
-    after the last step. Returns (advantages, returns = advantages + values).
-    """
-    steps = rewards.shape[0]
-    advantages = np.zeros_like(rewards, dtype=np.float32)
-    last_gae = np.zeros_like(last_values, dtype=np.float32)
-    for t in reversed(range(steps)):
-        next_values = last_values if t == steps - 1 else values[t + 1]
-        not_done = 1.0 - dones[t].astype(np.float32)
-        delta = rewards[t] + gamma * next_values * not_done - values[t]
-        last_gae = delta + gamma * lam * not_done * last_gae
-        advantages[t] = last_gae
-    return advantages, advantages + values
 
 
 def adapt_kl_coef(kl_coef: float, kl: float, kl_target: float) -> float:

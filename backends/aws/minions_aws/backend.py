@@ -7,7 +7,15 @@ task's tags; `startedBy` stays, so a run's tasks are always found by it),
 tagged with the run id, role and expiry, on awsvpc networking in the
 configured subnets and security group.
 
-The run's token and TLS key reach the task as container environment
+The four verbs of the backend interface: `place` is RunTask, 10 tasks a
+call, returning at once; `observe` is one DescribeTasks round for all the
+handles (100 a call, shared with every other thread observing at that
+moment: watch.py); `stop` is StopTask; `find` is ListTasks by `startedBy`.
+A Handle keeps the task ARN, cluster and capacity provider in `private`.
+
+The task definition carries where the runtime listens
+(`platform_environment`); the run's settings (`spec.environment`) and its
+token and TLS key (`spec.secrets`) reach the task as container environment
 overrides of RunTask: they are never logged, but anyone who may call
 DescribeTasks in the account can read them. In a real account the stronger
 option is Secrets Manager (`secrets` in the container definition, read by
@@ -26,6 +34,7 @@ import time
 import uuid
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +42,13 @@ from minions.backend import (
     Backend,
     BackendContext,
     Check,
-    Instance,
+    Handle,
     InstanceState,
     LaunchSpec,
+    Observation,
     PriceSheet,
     Resources,
 )
-from minions.client import wait_serving
 from minions.errors import BackendError, ConfigError, LaunchError
 from minions_aws import tasks
 from minions_aws.api import THROTTLING_CODES, AwsApi, BotoCoreError, ClientError, error_code
@@ -52,13 +61,14 @@ from minions_aws.taskdef import (
     TaskShape,
     parse_family,
 )
-from minions_aws.watch import TaskWatch, chunks, gone
+from minions_aws.watch import DescribeRounds, chunks, describe_all
 
 RUN_TASK_LIMIT = 10
 """Tasks one RunTask call may start."""
 OVERRIDES_LIMIT = 8192
 """Characters RunTask allows for all overrides together."""
 _STARTED_BY = re.compile(r"^[A-Za-z0-9_/-]{1,128}$")
+GONE = (InstanceState.STOPPED, InstanceState.FAILED)
 
 # What to do about each kind of RunTask failure, by a word of its reason.
 FAILURE_FIXES = (
@@ -92,6 +102,13 @@ def _epoch(value: Any) -> float | None:
     return None
 
 
+def _float(text: str | None) -> float | None:
+    try:
+        return None if text is None else float(text)
+    except ValueError:
+        return None
+
+
 class AwsBackend(Backend):
     name = "aws"
     serves_public = True
@@ -101,12 +118,15 @@ class AwsBackend(Backend):
         self.options = AwsOptions.from_mapping(context.options)
         self._api: AwsApi | None = None
         self._definitions: TaskDefinitions | None = None
-        self._watch: TaskWatch | None = None
-        self._public_ips: dict[str, str] = {}
+        self._rounds: dict[str, DescribeRounds] = {}
+        self._ips: dict[str, str] = {}
+        """IPs looked up once per task (a public IP, a GPU instance's), by task id."""
+        self._final: dict[str, Observation] = {}
+        """Observations of tasks ECS has stopped, by ARN: they never change again."""
         self._quota: tuple[float, str] | None = None
         self._lock = threading.Lock()
         self.interrupted: set[str] = set()
-        """Ids of the tasks Fargate Spot interrupted (seen by status or terminate)."""
+        """Ids of the tasks Fargate Spot interrupted (seen by observe or stop)."""
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -115,7 +135,6 @@ class AwsBackend(Backend):
             if self._api is None:
                 self._api = AwsApi(self.options)
                 self._definitions = TaskDefinitions(self._api, self.options)
-                self._watch = TaskWatch(self._describe, self.options.poll_interval_s)
             return self._api
 
     @property
@@ -125,32 +144,39 @@ class AwsBackend(Backend):
         return self._definitions
 
     @property
-    def watch(self) -> TaskWatch:
-        self.api  # noqa: B018
-        assert self._watch is not None
-        return self._watch
-
-    @property
     def interruptions(self) -> int:
         """How many of this backend's tasks Fargate Spot interrupted."""
         return len(self.interrupted)
 
-    def _describe(self, arns: list[str]) -> dict[str, dict[str, Any]]:
-        reply = self.api.call("ecs", "describe_tasks", cluster=self.options.cluster,
-                              tasks=arns, include=["TAGS"])
+    def _describe(self, cluster: str, arns: list[str]) -> dict[str, dict[str, Any]]:
+        reply = self.api.call("ecs", "describe_tasks", cluster=cluster, tasks=arns,
+                              include=["TAGS"])
         return {t["taskArn"]: t for t in reply.get("tasks", [])}
 
-    def _describe_all(self, arns: list[str]) -> dict[str, dict[str, Any]]:
-        found: dict[str, dict[str, Any]] = {}
-        for chunk in chunks(arns):
-            found.update(self._describe(chunk))
-        return {arn: found.get(arn) or gone(arn) for arn in arns}
+    def _rounds_of(self, cluster: str) -> DescribeRounds:
+        with self._lock:
+            if cluster not in self._rounds:
+                self._rounds[cluster] = DescribeRounds(partial(self._describe, cluster),
+                                                       self.options.poll_interval_s)
+            return self._rounds[cluster]
 
-    def _note_interruption(self, instance: Instance, task: dict[str, Any]) -> None:
-        if tasks.interrupted(task):
-            instance.details["interrupted"] = True
-            with self._lock:
-                self.interrupted.add(instance.instance_id)
+    def _note_interruption(self, handle: Handle, task: dict[str, Any]) -> bool:
+        if not tasks.interrupted(task):
+            return False
+        with self._lock:
+            self.interrupted.add(handle.instance_id)
+        return True
+
+    @staticmethod
+    def _arn(handle: Handle) -> str:
+        arn = handle.private.get("task_arn")
+        if not isinstance(arn, str) or not arn:
+            raise BackendError(f"the handle of {handle.role} instance {handle.instance_id} "
+                               "carries no task ARN: it was not placed by the aws backend")
+        return arn
+
+    def _cluster(self, handle: Handle) -> str:
+        return str(handle.private.get("cluster") or self.options.cluster)
 
     # ------------------------------------------------------------------ sizes
     def _shape(self, spec: LaunchSpec) -> TaskShape:
@@ -179,7 +205,7 @@ class AwsBackend(Backend):
             provider = "FARGATE"
         return [{"capacityProvider": provider, "weight": 1}]
 
-    # ------------------------------------------------------------------ verbs
+    # ------------------------------------------------------------------ prices
     def price_sheet(self) -> PriceSheet:
         return self.options.price_sheet()
 
@@ -188,7 +214,8 @@ class AwsBackend(Backend):
         spot = role == "actor" and self.options.capacity == "FARGATE_SPOT"
         return self.options.price_sheet(spot=spot)
 
-    def launch(self, specs: Sequence[LaunchSpec]) -> list[Instance]:
+    # ------------------------------------------------------------------ place
+    def place(self, specs: Sequence[LaunchSpec]) -> list[Handle]:
         missing = self.options.missing_for_launch()
         if missing:
             name, fix = missing[0]
@@ -202,7 +229,7 @@ class AwsBackend(Backend):
             key = (spec.run_id, shape, tuple(sorted(spec.environment.items())),
                    tuple(sorted(spec.secrets.items())))
             groups.setdefault(key, []).append(spec)
-        started: list[Instance] = []
+        started: list[Handle] = []
         try:
             for (_, shape, _, _), group in groups.items():
                 arn = self.definitions.arn(shape)
@@ -218,12 +245,10 @@ class AwsBackend(Backend):
             raise
         return started
 
-    def _run_batch(self, arn: str, shape: TaskShape, batch: list[LaunchSpec]) -> list[Instance]:
+    def _run_batch(self, arn: str, shape: TaskShape, batch: list[LaunchSpec]) -> list[Handle]:
+        """One RunTask call for specs that differ in nothing but their expiry."""
         spec = batch[0]
-        environment = {**spec.environment, "MINIONS_RUN_ID": spec.run_id,
-                       "MINIONS_ROLE": spec.role,
-                       "MINIONS_THREADS": str(max(1, shape.cpu_units // 1024))}
-        values = {**environment, **spec.secrets}
+        values = {**spec.environment, **spec.secrets}
         overrides = {"containerOverrides": [{
             "name": CONTAINER,
             "environment": [{"name": k, "value": v} for k, v in sorted(values.items())]}]}
@@ -248,27 +273,25 @@ class AwsBackend(Backend):
         # what Fargate bills: the task's size (the same as asked for, unless rounded up)
         billed = Resources(shape.cpu_units / 1024, shape.memory_mib / 1024, shape.gpus,
                            spec.resources.gpu_type)
-        instances = [self._instance(task, spec.run_id, spec.role, billed, requested_at)
-                     for task in reply.get("tasks", [])]
+        handles = [self._handle(task, s.run_id, s.role, billed, requested_at, s.expires_at)
+                   for task, s in zip(reply.get("tasks", []), batch, strict=False)]
         failures = reply.get("failures") or []
-        if failures or len(instances) != len(batch):
-            self._stop_quietly(instances)
+        if failures or len(handles) != len(batch):
+            self._stop_quietly(handles)
             reasons = sorted({str(f.get("reason", "unknown")) + (
                 f" ({f['detail']})" if f.get("detail") else "") for f in failures})
-            reason = "; ".join(reasons) or f"{len(instances)} tasks started of {len(batch)}"
-            raise LaunchError(f"RunTask could not start {len(batch) - len(instances)} of "
+            reason = "; ".join(reasons) or f"{len(handles)} tasks started of {len(batch)}"
+            raise LaunchError(f"RunTask could not start {len(batch) - len(handles)} of "
                               f"{len(batch)} {spec.role} tasks in cluster "
                               f"{self.options.cluster}: {reason}. Fix: {failure_fix(reason)}")
-        return instances
+        return handles
 
-    def _instance(self, task: dict[str, Any], run_id: str, role: str, resources: Resources,
-                  requested_at: float) -> Instance:
+    def _handle(self, task: dict[str, Any], run_id: str, role: str, resources: Resources,
+                requested_at: float, expires_at: float | None) -> Handle:
         arn = str(task["taskArn"])
-        return Instance(
-            instance_id=tasks.task_id(arn), run_id=run_id, role=role, resources=resources,
-            state=InstanceState.PENDING, requested_at=requested_at,
-            details={"task_arn": arn, "cluster": self.options.cluster,
-                     "capacity": task.get("capacityProviderName") or ""})
+        return Handle(tasks.task_id(arn), run_id, role, resources, requested_at, expires_at,
+                      {"task_arn": arn, "cluster": self.options.cluster,
+                       "capacity": str(task.get("capacityProviderName") or "")})
 
     def _api_failure(self, what: str, exc: BaseException) -> str:
         code = error_code(exc)
@@ -288,60 +311,124 @@ class AwsBackend(Backend):
                 + (f" (after {retried} throttled or transient retries)" if throttled else "")
                 + f". Fix: {fixes.get(code, 'run `minions doctor --backend aws`')}")
 
-    # -------------------------------------------------------------- readiness
-    def _address(self, task: dict[str, Any]) -> str | None:
-        """host:port of the task's runtime, once its network interface has an IP."""
-        tid = tasks.task_id(str(task["taskArn"]))
-        if self.options.address_dir is not None:
-            path = Path(self.options.address_dir) / tid
-            try:
-                text = path.read_text().strip()
-            except OSError:
-                return None
-            return text or None
-        if task.get("containerInstanceArn") and not tasks.eni_detail(task, "networkInterfaceId"):
-            ip = self._public_ips.get(tid) or self._instance_ip(task)   # host network
-        elif self.options.assign_public_ip:
-            ip = self._public_ips.get(tid) or self._public_ip(task)
-        else:
-            ip = tasks.eni_detail(task, "privateIPv4Address")
-        return f"{ip}:{self.options.port}" if ip else None
+    # ------------------------------------------------------------------ observe
+    def observe(self, handles: Sequence[Handle]) -> list[Observation]:
+        """One DescribeTasks round for every handle not known stopped (100 a call), then
+        the addresses of those running that have none in their description yet (one
+        DescribeNetworkInterfaces, or container instance lookup, for all of them)."""
+        with self._lock:
+            final = {h.instance_id: self._final.get(self._arn(h)) for h in handles}
+        by_cluster: dict[str, list[str]] = {}
+        for h in handles:
+            if final[h.instance_id] is None:
+                by_cluster.setdefault(self._cluster(h), []).append(self._arn(h))
+        described: dict[str, dict[str, Any]] = {}
+        try:
+            for cluster, arns in by_cluster.items():
+                described.update(self._rounds_of(cluster).describe(arns))
+            running = [t for t in described.values()
+                       if tasks.state_of(t) is InstanceState.RUNNING]
+            addresses = self._addresses(running)
+        except (ClientError, BotoCoreError) as exc:
+            raise BackendError(self._api_failure("DescribeTasks", exc)) from exc
+        out = []
+        for h in handles:
+            seen = final[h.instance_id]
+            if seen is None:
+                task = described[self._arn(h)]
+                seen = self._observation(h, task, addresses.get(h.instance_id))
+            out.append(seen)
+        return out
 
-    def _public_ip(self, task: dict[str, Any]) -> str | None:
-        eni = tasks.eni_detail(task, "networkInterfaceId")
-        if not eni:
-            return None
-        reply = self.api.call("ec2", "describe_network_interfaces", NetworkInterfaceIds=[eni])
-        for interface in reply.get("NetworkInterfaces", []):
-            ip = (interface.get("Association") or {}).get("PublicIp")
-            if ip:
-                self._public_ips[tasks.task_id(str(task["taskArn"]))] = str(ip)
-                return str(ip)
-        return None
+    def _observation(self, handle: Handle, task: dict[str, Any], address: str | None
+                     ) -> Observation:
+        state = tasks.state_of(task)
+        if state not in GONE:
+            return Observation(state, address if state is InstanceState.RUNNING else None)
+        interrupted = self._note_interruption(handle, task)
+        reason = tasks.stop_description(task)
+        if task.get("stoppedReason") != tasks.STOPPED_BY_US:  # its log says why it ended
+            reason += f"; its log ends:\n{self._logs(handle)}"
+        seen = Observation(state, reason=f"ECS task stopped: {reason}", interrupted=interrupted)
+        if task.get("lastStatus") == "STOPPED":
+            with self._lock:
+                self._final[self._arn(handle)] = seen
+        return seen
 
-    def _instance_ip(self, task: dict[str, Any]) -> str | None:
-        """The IP of the EC2 instance a host-network task runs on (public if it has one)."""
-        reply = self.api.call("ecs", "describe_container_instances",
-                              cluster=self.options.cluster,
-                              containerInstances=[task["containerInstanceArn"]])
-        ids = [c["ec2InstanceId"] for c in reply.get("containerInstances", [])]
-        if not ids:
-            return None
-        found = self.api.call("ec2", "describe_instances", InstanceIds=ids)
-        for reservation in found.get("Reservations", []):
-            for ec2 in reservation.get("Instances", []):
-                ip = ec2.get("PublicIpAddress") if self.options.assign_public_ip else None
-                ip = ip or ec2.get("PrivateIpAddress")
+    def _addresses(self, running: list[dict[str, Any]]) -> dict[str, str]:
+        """host:port of each running task's runtime, by task id, for those whose network
+        interface (or instance) has an IP yet."""
+        port = self.options.port
+        out: dict[str, str] = {}
+        by_eni: dict[str, str] = {}
+        by_instance: dict[str, list[str]] = {}
+        for task in running:
+            tid = tasks.task_id(str(task["taskArn"]))
+            if self.options.address_dir is not None:
+                with contextlib.suppress(OSError):
+                    text = (Path(self.options.address_dir) / tid).read_text().strip()
+                    if text:
+                        out[tid] = text
+                continue
+            with self._lock:
+                known = self._ips.get(tid)
+            eni = tasks.eni_detail(task, "networkInterfaceId")
+            if known:
+                out[tid] = f"{known}:{port}"
+            elif task.get("containerInstanceArn") and not eni:   # host network (GPU)
+                by_instance.setdefault(str(task["containerInstanceArn"]), []).append(tid)
+            elif self.options.assign_public_ip:
+                if eni:
+                    by_eni[eni] = tid
+            else:
+                ip = tasks.eni_detail(task, "privateIPv4Address")
                 if ip:
-                    self._public_ips[tasks.task_id(str(task["taskArn"]))] = str(ip)
-                    return str(ip)
-        return None
+                    out[tid] = f"{ip}:{port}"
+        found = {**self._public_ips(by_eni), **self._instance_ips(by_instance)}
+        with self._lock:
+            self._ips.update(found)
+        return out | {tid: f"{ip}:{port}" for tid, ip in found.items()}
 
-    def _logs(self, instance: Instance) -> str:
+    def _public_ips(self, by_eni: dict[str, str]) -> dict[str, str]:
+        """The public IPs of these network interfaces, by task id (those that have one)."""
+        out: dict[str, str] = {}
+        for chunk in chunks(sorted(by_eni)):
+            reply = self.api.call("ec2", "describe_network_interfaces", Filters=[
+                {"Name": "network-interface-id", "Values": chunk}])
+            for interface in reply.get("NetworkInterfaces", []):
+                ip = (interface.get("Association") or {}).get("PublicIp")
+                tid = by_eni.get(str(interface.get("NetworkInterfaceId")))
+                if ip and tid:
+                    out[tid] = str(ip)
+        return out
+
+    def _instance_ips(self, by_instance: dict[str, list[str]]) -> dict[str, str]:
+        """The IPs of the EC2 instances host-network tasks run on (public if they have
+        one and assign_public_ip is set), by task id."""
+        out: dict[str, str] = {}
+        for chunk in chunks(sorted(by_instance)):
+            reply = self.api.call("ecs", "describe_container_instances",
+                                  cluster=self.options.cluster, containerInstances=chunk)
+            ec2_of = {str(c["ec2InstanceId"]): str(c["containerInstanceArn"])
+                      for c in reply.get("containerInstances", [])}
+            if not ec2_of:
+                continue
+            found = self.api.call("ec2", "describe_instances", Filters=[
+                {"Name": "instance-id", "Values": sorted(ec2_of)}])
+            for reservation in found.get("Reservations", []):
+                for ec2 in reservation.get("Instances", []):
+                    ip = ec2.get("PublicIpAddress") if self.options.assign_public_ip else None
+                    ip = ip or ec2.get("PrivateIpAddress")
+                    container_instance = ec2_of.get(str(ec2.get("InstanceId")))
+                    if ip and container_instance:
+                        out.update({tid: str(ip) for tid in by_instance[container_instance]})
+        return out
+
+    def _logs(self, handle: Handle) -> str:
         """The end of the task's CloudWatch log, or why there is none."""
         if not self.options.log_group:
             return "(no log group configured)"
-        stream = f"{LOG_STREAM_PREFIX}/{CONTAINER}/{instance.instance_id}"
+        stream = f"{LOG_STREAM_PREFIX}/{CONTAINER}/{handle.instance_id}"
         try:
             reply = self.api.call("logs", "get_log_events", logGroupName=self.options.log_group,
                                   logStreamName=stream, limit=30, startFromHead=False)
@@ -350,79 +437,33 @@ class AwsBackend(Backend):
         lines = [str(e.get("message", "")).rstrip() for e in reply.get("events", [])]
         return "\n".join(lines)[-1500:] or f"(log stream {stream} is empty)"
 
-    def _death(self, instance: Instance, task: dict[str, Any]) -> str | None:
-        state = tasks.state_of(task)
-        if state not in (InstanceState.STOPPED, InstanceState.FAILED):
-            return None
-        self._note_interruption(instance, task)
-        return (f"ECS task {instance.instance_id} ({instance.role}) stopped before it served: "
-                f"{tasks.stop_description(task)}; its log ends:\n{self._logs(instance)}")
-
-    def wait_ready(self, instance: Instance, timeout_s: float) -> Instance:
-        deadline = time.monotonic() + timeout_s
-        arn = str(instance.details["task_arn"])
-        watch = self.watch
-        watch.add(arn)
-        try:
-            while True:
-                task = watch.get(arn)
-                death = self._death(instance, task)
-                if death:
-                    raise LaunchError(death)
-                address = self._address(task) if task.get("lastStatus") == "RUNNING" else None
-                if address:
-                    break
-                if time.monotonic() > deadline:
-                    raise LaunchError(
-                        f"ECS task {instance.instance_id} was not RUNNING with an address in "
-                        f"{timeout_s:g} s (last status {task.get('lastStatus')})")
-                time.sleep(min(self.options.poll_interval_s, 0.5))
-
-            def alive() -> str | None:
-                return self._death(instance, watch.get(arn))
-
-            wait_serving(address, self.context.token or "",
-                         max(0.1, deadline - time.monotonic()), alive=alive,
-                         tls_cert=self.context.tls_cert)
-        except (ClientError, BotoCoreError) as exc:
-            raise LaunchError(self._api_failure("DescribeTasks", exc)) from exc
-        finally:
-            watch.discard(arn)
-        instance.address = address
-        instance.state = InstanceState.RUNNING
-        return instance
-
-    def status(self, instance: Instance) -> InstanceState:
-        arn = str(instance.details["task_arn"])
-        try:
-            task = self._describe_all([arn])[arn]
-        except (ClientError, BotoCoreError) as exc:
-            raise BackendError(self._api_failure("DescribeTasks", exc)) from exc
-        self._note_interruption(instance, task)
-        return tasks.state_of(task)
-
     # ------------------------------------------------------------------ stop
-    def terminate(self, instances: Sequence[Instance]) -> None:
-        by_arn = {str(i.details["task_arn"]): i for i in instances}
+    def stop(self, handles: Sequence[Handle]) -> None:
+        by_arn = {self._arn(h): h for h in handles}
         if not by_arn:
             return
         errors: list[str] = []
-        try:
-            described = self._describe_all(list(by_arn))
-        except (ClientError, BotoCoreError) as exc:
-            errors.append(self._api_failure("DescribeTasks", exc))
-            described = {}        # stop every one of them then, blind
-        live = []
-        for arn in by_arn:
-            task = described.get(arn)
-            if task is not None:
-                self._note_interruption(by_arn[arn], task)
-            if task is None or task.get("desiredStatus") != "STOPPED":
-                live.append(arn)
-
-        def stop(arn: str) -> None:
+        live: list[tuple[str, str]] = []
+        by_cluster: dict[str, list[str]] = {}
+        for arn, h in by_arn.items():
+            by_cluster.setdefault(self._cluster(h), []).append(arn)
+        for cluster, arns in by_cluster.items():
             try:
-                self.api.call("ecs", "stop_task", cluster=self.options.cluster, task=arn,
+                described = describe_all(partial(self._describe, cluster), arns)
+            except (ClientError, BotoCoreError) as exc:
+                errors.append(self._api_failure("DescribeTasks", exc))
+                described = {}        # stop every one of them then, blind
+            for arn in arns:
+                task = described.get(arn)
+                if task is not None:
+                    self._note_interruption(by_arn[arn], task)
+                if task is None or task.get("desiredStatus") != "STOPPED":
+                    live.append((cluster, arn))
+
+        def stop(target: tuple[str, str]) -> None:
+            cluster, arn = target
+            try:
+                self.api.call("ecs", "stop_task", cluster=cluster, task=arn,
                               reason=tasks.STOPPED_BY_US)
             except (ClientError, BotoCoreError) as exc:
                 if "not found" not in str(exc).lower():
@@ -431,25 +472,23 @@ class AwsBackend(Backend):
         if live:
             with ThreadPoolExecutor(max_workers=min(8, len(live))) as pool:
                 list(pool.map(stop, live))
-        for instance in instances:
-            instance.state = InstanceState.STOPPED
         stop_errors = [e for e in errors if e.startswith("StopTask")]
         if stop_errors:
             raise BackendError(f"{len(stop_errors)} tasks could not be stopped: "
                                f"{stop_errors[0]}")
 
-    def _stop_quietly(self, instances: Sequence[Instance]) -> None:
-        """Stop what a failed launch started; the launch's own error is what matters."""
+    def _stop_quietly(self, handles: Sequence[Handle]) -> None:
+        """Stop what a failed placement started; the placement's own error is what matters."""
         with contextlib.suppress(BackendError, ClientError, BotoCoreError):
-            self.terminate(instances)
+            self.stop(handles)
 
-    # ------------------------------------------------------------------ listing
-    def list_instances(self, run_id: str | None = None) -> list[Instance]:
+    # ------------------------------------------------------------------ find
+    def find(self, run_id: str | None = None) -> list[Handle]:
         arns: list[str] = []
+        cluster = self.options.cluster
         try:
             for desired in ("RUNNING", "PENDING"):
-                params: dict[str, Any] = {"cluster": self.options.cluster,
-                                          "desiredStatus": desired}
+                params: dict[str, Any] = {"cluster": cluster, "desiredStatus": desired}
                 if run_id:
                     params["startedBy"] = run_id
                 while True:
@@ -458,30 +497,28 @@ class AwsBackend(Backend):
                     if not reply.get("nextToken"):
                         break
                     params["nextToken"] = reply["nextToken"]
-            described = self._describe_all(arns) if arns else {}
+            described = describe_all(partial(self._describe, cluster), arns)
         except (ClientError, BotoCoreError) as exc:
             raise BackendError(self._api_failure("ListTasks", exc)) from exc
         found = []
         for arn, task in described.items():
-            shape = parse_family(tasks.family_of(task))
+            family = tasks.family_of(task)
+            shape = parse_family(family)
             started_by = str(task.get("startedBy") or "")
-            if shape is None or not started_by or not tasks.family_of(task).startswith(
+            if shape is None or not started_by or not family.startswith(
                     self.options.family_prefix + "-"):
                 continue        # not a minions task (another family, or a service's)
-            state = tasks.state_of(task)
-            if state in (InstanceState.STOPPED, InstanceState.FAILED):
+            if tasks.state_of(task) in GONE:
                 continue
-            role = tasks.tag(task, "minions:role") or shape.role
-            instance = Instance(
-                instance_id=tasks.task_id(arn), run_id=started_by, role=role,
+            found.append(Handle(
+                instance_id=tasks.task_id(arn), run_id=started_by,
+                role=tasks.tag(task, "minions:role") or shape.role,
                 resources=Resources(shape.cpu_units / 1024, shape.memory_mib / 1024,
                                     shape.gpus),
-                state=state,
                 requested_at=_epoch(task.get("createdAt")) or time.time(),
-                details={"task_arn": arn, "cluster": self.options.cluster,
-                         "capacity": task.get("capacityProviderName") or "",
-                         "expires_at": tasks.tag(task, "minions:expires-at")})
-            found.append(instance)
+                expires_at=_float(tasks.tag(task, "minions:expires-at")),
+                private={"task_arn": arn, "cluster": cluster,
+                         "capacity": str(task.get("capacityProviderName") or "")}))
         return found
 
     # ------------------------------------------------------------------ limits

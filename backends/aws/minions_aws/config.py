@@ -11,7 +11,6 @@ reads `AWS_ENDPOINT_URL` itself. Credentials come from boto3's default chain
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import re
 from collections.abc import Mapping
@@ -19,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from minions.backend import PriceSheet
-from minions.config import backend_options
+from minions.config import plugin_options
 from minions.errors import ConfigError
 from minions_aws import prices
 
@@ -84,8 +83,9 @@ class AwsOptions:
     """Data-plane hook: read a task's address (`host:port`) from the file named by its task
     id in this folder instead of its network interface. For tunnels and emulators whose
     tasks are not reachable at their IPs; None in a real account."""
-    poll_interval_s: float = 2.0
-    """Seconds between DescribeTasks polls while tasks start (one call covers every task)."""
+    poll_interval_s: float = 1.0
+    """Seconds at least between two DescribeTasks rounds: every `observe` made at once
+    shares one round, 100 tasks a call (watch.py)."""
     run_task_rate: float = 20.0
     """RunTask calls per second at most (ECS allows 20)."""
     launch_rate: float = 20.0
@@ -98,16 +98,12 @@ class AwsOptions:
     """First wait before retrying a throttled call (doubles, with jitter, up to 20 s)."""
     family_prefix: str = "minions"
     """Prefix of the task definition families (and how gc recognises our tasks)."""
-    vcpu_hour: float | None = None
-    gb_hour: float | None = None
-    gpu_hour: float | None = None
-    """Price overrides (USD); default: the Fargate sheet in prices.py."""
 
     # ------------------------------------------------------------------ loading
     @classmethod
     def from_mapping(cls, raw: Mapping[str, Any],
                      env: Mapping[str, str] | None = None) -> AwsOptions:
-        options = backend_options(cls, SECTION, raw, os.environ if env is None else env,
+        options = plugin_options(cls, SECTION, raw, os.environ if env is None else env,
                                   ENV_PREFIX, {"region": ("AWS_REGION", "AWS_DEFAULT_REGION")})
         options.check()
         return options
@@ -147,10 +143,6 @@ class AwsOptions:
         for name in ("launch_burst", "api_attempts", "vcpu_quota"):
             if getattr(self, name) < 1:
                 raise bad(name, f"{getattr(self, name)!r} must be >= 1")
-        for name in ("vcpu_hour", "gb_hour", "gpu_hour"):
-            value = getattr(self, name)
-            if value is not None and value < 0:
-                raise bad(name, f"{value!r} must be a price >= 0")
         if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", self.family_prefix):
             raise bad("family_prefix", f"{self.family_prefix!r} must be 1-64 letters, "
                       "digits, - or _")
@@ -165,16 +157,6 @@ class AwsOptions:
 
     def price_sheet(self, spot: bool = False) -> PriceSheet:
         """The Fargate sheet: on-demand rates (the learner, and the run's default), or
-        Spot rates for actors on FARGATE_SPOT (`spot=True`)."""
-        sheet = prices.fargate_sheet(self.cpu_architecture, spot=spot,
-                                     gpu_hour=prices.GPU_HOUR if self.gpu_hour is None
-                                     else self.gpu_hour)
-        if self.vcpu_hour is None and self.gb_hour is None:
-            return sheet
-        return dataclasses.replace(
-            sheet, name=f"{sheet.name}, rates from [{SECTION}]",
-            vcpu_second=sheet.vcpu_second if self.vcpu_hour is None
-            else self.vcpu_hour / prices.HOUR,
-            gb_second=sheet.gb_second if self.gb_hour is None else self.gb_hour / prices.HOUR,
-            source=f"[{SECTION}] in the run's config file; otherwise {sheet.source}")
-
+        Spot rates for actors on FARGATE_SPOT (`spot=True`). The core applies
+        `[backend.aws.prices]` over it (minions/backend_tables.py)."""
+        return prices.fargate_sheet(self.cpu_architecture, spot=spot)

@@ -10,7 +10,8 @@ Fargate Spot prices float with supply and demand (AWS moves them slowly,
 typically 50-70% below on-demand); the recorded value is one observation.
 Fargate Spot runs x86_64 tasks only, so there is no ARM Spot sheet.
 
-Override any rate with `[backend.aws] vcpu_hour / gb_hour / gpu_hour`.
+Override any rate with `[backend.aws.prices]` (USD per hour: vcpu_hour, gb_hour,
+gpu_hour; per role in `[backend.aws.prices.actor]`), which the core applies.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 The family name carries the role, the size and a digest of the whole
 definition, so an existing family is always the definition wanted (no
-re-registration, no drift), and `list_instances` can read a task's role and
+re-registration, no drift), and `find` can read a task's role and
 size from its task definition ARN even after StopTask dropped its tags.
 """
 
@@ -15,6 +15,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
+from minions.backend import platform_environment
 from minions_aws.api import AwsApi, ClientError
 from minions_aws.config import AwsOptions
 
@@ -57,11 +58,10 @@ def definition(options: AwsOptions, shape: TaskShape) -> dict[str, Any]:
         # the emulator needs container memory besides task memory; AWS accepts both
         "memory": shape.memory_mib,
         "portMappings": [{"containerPort": options.port, "protocol": "tcp"}],
-        "environment": [
-            {"name": "MINIONS_HOST", "value": "0.0.0.0"},
-            {"name": "MINIONS_PORT", "value": str(options.port)},
-            {"name": "MINIONS_ROLE", "value": shape.role},
-        ],
+        # what the platform decides: where the runtime listens; the run's settings
+        # (role included) come with each RunTask as overrides (spec.environment)
+        "environment": [{"name": k, "value": v} for k, v in
+                        sorted(platform_environment("0.0.0.0", options.port).items())],
         # Spot gives 2 minutes; the runtime stops within a second of SIGTERM
         "stopTimeout": 30,
     }

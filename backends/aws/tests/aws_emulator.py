@@ -41,7 +41,6 @@ import boto3
 from moto.server import ThreadedMotoServer
 
 from minions.backend import BackendContext
-from minions.testing.backend_contract import contract_certificate, contract_token
 from minions_aws import AwsBackend
 
 REGION = "us-east-1"
@@ -470,12 +469,10 @@ def toml_table(name: str, values: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def make_backend(tmp_path: Path, options: dict[str, Any], run_id: str = "contract",
-                 tls: bool = True) -> AwsBackend:
-    return AwsBackend(BackendContext(
-        runs_root=tmp_path / "runs", options=options, run_id=run_id, token=contract_token(),
-        tls_cert=contract_certificate().cert_pem if tls else None))
-
+def make_backend(tmp_path: Path, options: dict[str, Any], run_id: str = "contract"
+                 ) -> AwsBackend:
+    return AwsBackend(BackendContext(runs_root=tmp_path / "runs", options=options,
+                                     run_id=run_id))
 
 
 @contextlib.contextmanager

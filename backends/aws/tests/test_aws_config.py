@@ -43,7 +43,6 @@ def test_the_price_sheets_bill_per_second_with_the_one_minute_minimum() -> None:
     assert sheet.as_of and sheet.source.startswith("https://aws.amazon.com/fargate/pricing/")
     with pytest.raises(ValueError, match="x86_64 tasks only"):
         fargate_sheet("ARM64", spot=True)
-    assert AwsOptions(vcpu_hour=1.0).price_sheet().vcpu_second == pytest.approx(1 / 3600)
 
 
 def test_options_come_from_toml_then_environment_and_are_checked() -> None:
@@ -103,3 +102,19 @@ def test_spot_actors_are_billed_at_spot_rates_and_the_learner_on_demand(tmp_path
     assert spot.price_sheet_for("learner") == fargate_sheet(spot=False)
     on_demand = AwsBackend(BackendContext(runs_root=tmp_path, options={"region": "us-east-1"}))
     assert on_demand.price_sheet_for("actor") == fargate_sheet(spot=False)
+
+
+def test_prices_are_overridden_by_the_cores_table_not_by_options(tmp_path: Path) -> None:
+    from minions.backend_tables import open_backend
+
+    opened = open_backend("aws", {"region": "us-east-1", "capacity": "FARGATE_SPOT",
+                                  "prices": {"vcpu_hour": 1.0,
+                                             "learner": {"gb_hour": 0.5}}}, tmp_path)
+    actor, learner = opened.price_sheet("actor"), opened.price_sheet("learner")
+    assert actor.vcpu_second == pytest.approx(1 / 3600)
+    assert actor.gb_second == fargate_sheet(spot=True).gb_second      # Spot, not overridden
+    assert learner.vcpu_second == pytest.approx(1 / 3600)
+    assert learner.gb_second == pytest.approx(0.5 / 3600)
+    assert opened.backend.price_sheet_for("actor") == fargate_sheet(spot=True)
+    with pytest.raises(ConfigError, match=r"backend\.aws\.vcpu_hour.*not a known option"):
+        AwsOptions.from_mapping({"vcpu_hour": 1.0}, {})

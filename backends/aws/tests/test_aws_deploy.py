@@ -27,7 +27,6 @@ from click.testing import CliRunner
 from minions.backend import Resources
 from minions.billing import read_ledger
 from minions.cli import main
-from minions_aws import AwsBackend
 from minions_aws.prices import BILLING_MINIMUM_S, ON_DEMAND_X86
 
 CLI = [sys.executable, "-m", "minions.cli"]
@@ -132,13 +131,6 @@ def test_a_spot_interruption_mid_round_loses_no_trajectories(
     from minions.config import load_config
     from minions.trainer import Trainer
 
-    backends: list[AwsBackend] = []
-
-    class Recorded(AwsBackend):
-        def __init__(self, *args: Any) -> None:
-            super().__init__(*args)
-            backends.append(self)
-
     config = write_config(tmp_path, {**aws, "capacity": "FARGATE_SPOT"})
     # The interrupted task is killed 0.3 s after its SIGTERM (its stop timeout, scaled
     # down), before round 2's Sample call can finish: the call is cut off mid-round
@@ -151,7 +143,6 @@ def test_a_spot_interruption_mid_round_loses_no_trajectories(
                       {"num_envs": str(envs), "steps_per_env": str(steps), "epochs": "1",
                        "hidden_sizes": "64,64"})
     trainer = Trainer(cfg)
-    trainer.backend_cls = Recorded
     interrupted: list[str] = []
 
     def on_round(m: Any) -> None:
@@ -173,8 +164,8 @@ def test_a_spot_interruption_mid_round_loses_no_trajectories(
     # every round used exactly one whole rollout per actor: none lost, none twice
     assert all(r["env_steps"] == actors * envs * steps for r in rows)
     assert rows[0]["failed_calls"] == 0 and rows[1]["failed_calls"] >= 1
-    assert backends[0].interruptions >= 1
-    assert interrupted[0].rsplit("/", 1)[-1] in backends[0].interrupted
+    # the core counts a failed call whose instance observe says Spot interrupted
+    assert summary.interruptions >= 1
     assert moto.running_tasks("aws-spot") == []
 
 

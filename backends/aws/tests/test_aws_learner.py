@@ -11,7 +11,7 @@ from aws_emulator import FaultProxy, MotoAws, make_backend
 
 from minions.backend import InstanceState, Resources
 from minions.errors import ConfigError
-from minions.testing.backend_contract import contract_spec
+from minions.testing.backend_contract import contract_spec, start
 
 
 def test_the_gpu_learner_runs_on_the_gpu_capacity_provider(
@@ -20,10 +20,11 @@ def test_the_gpu_learner_runs_on_the_gpu_capacity_provider(
     backend = make_backend(tmp_path, {**aws, "learner": "gpu", "gpu_capacity_provider": provider,
                                       "learner_image": aws["image"] + "-cuda"})
     spec = replace(contract_spec(backend, role="learner"), resources=Resources(2.0, 4.0, 1))
-    [learner] = backend.launch([spec])
+    [ready] = start(backend, [spec])
+    learner = ready.handle
     try:
-        backend.wait_ready(learner, 60.0)
-        assert backend.status(learner) == InstanceState.RUNNING
+        [seen] = backend.observe([learner])
+        assert seen.state == InstanceState.RUNNING and seen.address == ready.address
         assert learner.resources == Resources(2.0, 4.0, 1)
         body = proxy.plan.bodies["RunTask"][0]
         assert body["capacityProviderStrategy"] == [{"capacityProvider": provider, "weight": 1}]
@@ -35,10 +36,11 @@ def test_the_gpu_learner_runs_on_the_gpu_capacity_provider(
         assert container["image"].endswith("-cuda")
         assert definition["requiresCompatibilities"] == ["EC2"]
         assert definition["networkMode"] == "host"
-        [listed] = backend.list_instances("contract")
+        [listed] = backend.find("contract")
         assert listed.role == "learner" and listed.resources.gpus == 1
+        assert listed.private["task_arn"] == learner.private["task_arn"]
     finally:
-        backend.terminate([learner])
+        backend.stop([learner])
 
 
 def test_a_gpu_learner_without_gpus_or_provider_is_refused(tmp_path: Path,
@@ -48,17 +50,18 @@ def test_a_gpu_learner_without_gpus_or_provider_is_refused(tmp_path: Path,
     backend = make_backend(tmp_path, {**aws, "learner": "gpu",
                                       "gpu_capacity_provider": "minions-gpu"})
     with pytest.raises(ConfigError, match=r"learner_gpus.*--learner-gpus 1"):
-        backend.launch([contract_spec(backend, role="learner")])
+        backend.place([contract_spec(backend, role="learner")])
 
 
 def test_the_cpu_learner_runs_on_fargate_on_demand_even_with_spot_actors(
         tmp_path: Path, aws: dict[str, Any], proxy: FaultProxy) -> None:
     backend = make_backend(tmp_path, {**aws, "capacity": "FARGATE_SPOT"})
     spec = replace(contract_spec(backend, role="learner"), resources=Resources(2.0, 4.0))
-    [learner] = backend.launch([spec])
+    [ready] = start(backend, [spec])
     try:
-        backend.wait_ready(learner, 60.0)
         body = proxy.plan.bodies["RunTask"][0]
         assert body["capacityProviderStrategy"] == [{"capacityProvider": "FARGATE", "weight": 1}]
+        assert backend.price_sheet_for("learner").name.startswith(
+            "AWS Fargate (Linux/x86, on-demand")
     finally:
-        backend.terminate([learner])
+        backend.stop([ready.handle])

@@ -3,7 +3,9 @@
 ACI's GPU support was retired on 2025-07-14, so a GPU learner runs as one
 manually triggered Container Apps job per instance (one replica, no retries)
 in an environment with a GPU workload profile. The job is the tagged
-resource `list_instances` finds; its one execution is the running function.
+resource `find` finds; its one execution is the running function, started by
+the backend once ARM has provisioned the job (backend.py: the first `observe`
+that finds it provisioned).
 Secrets are job secrets referenced by the container's variables (`secretRef`),
 the ACA way of keeping them out of the template.
 """
@@ -60,6 +62,14 @@ def job(spec: LaunchSpec, name: str, options: AzureOptions, requested_at: float,
                 resources=aca.ContainerResources(cpu=spec.resources.vcpus, memory=memory_gi))]),
         ),
     )
+
+
+def latest_execution(executions: list[aca.JobExecution]) -> aca.JobExecution | None:
+    """The execution a job's learner runs in: its newest (a job here has one)."""
+    def started(execution: aca.JobExecution) -> float:
+        when = execution.properties.start_time if execution.properties else None
+        return when.timestamp() if when is not None else 0.0
+    return max(executions, key=started, default=None)
 
 
 def execution_state(execution: aca.JobExecution) -> tuple[InstanceState, str]:

@@ -2,7 +2,7 @@
 
 Names: `mn-<run>-<role letter>-<random>` (ACI allows 63 lowercase letters,
 digits and dashes); the run id, role and expiry travel as tags, which is how
-`list_instances` finds a run's groups after a driver crash.
+`find` finds a run's groups after a driver crash.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from typing import Any
 
 from azure.mgmt.containerinstance import models as aci
 
-from minions.backend import InstanceState, LaunchSpec, Resources
+from minions.backend import InstanceState, LaunchSpec, Resources, platform_environment
 from minions_azure.config import AzureOptions
 
 CONTAINER = "runtime"
-TAG_RUN, TAG_ROLE, TAG_EXPIRES, TAG_VCPUS, TAG_MEMORY, TAG_GPUS, TAG_REQUESTED = (
+TAG_RUN, TAG_ROLE, TAG_EXPIRES, TAG_VCPUS, TAG_MEMORY, TAG_GPUS, TAG_GPU_TYPE, TAG_REQUESTED = (
     "minions-run", "minions-role", "minions-expires-at", "minions-vcpus", "minions-memory-gb",
-    "minions-gpus", "minions-requested-at")
+    "minions-gpus", "minions-gpu-type", "minions-requested-at")
 
 
 def group_name(run_id: str, role: str) -> str:
@@ -29,21 +29,31 @@ def group_name(run_id: str, role: str) -> str:
 
 
 def runtime_environment(spec: LaunchSpec, name: str, port: int) -> dict[str, str]:
-    """The runtime's plain settings: the spec's, plus where and as whom it serves."""
-    return {**spec.environment, "MINIONS_RUN_ID": spec.run_id, "MINIONS_INSTANCE_ID": name,
-            "MINIONS_ROLE": spec.role, "MINIONS_HOST": "0.0.0.0", "MINIONS_PORT": str(port),
-            "MINIONS_THREADS": str(max(1, int(spec.resources.vcpus)))}
+    """The runtime's plain settings: the spec's, unchanged, plus what the platform decides
+    (it listens on every interface of the container, at `port`, named `name`)."""
+    return {**spec.environment, **platform_environment("0.0.0.0", port, name)}
 
 
 def tags(spec: LaunchSpec, requested_at: float) -> dict[str, str]:
-    return {TAG_RUN: spec.run_id, TAG_ROLE: spec.role, TAG_EXPIRES: f"{spec.expires_at:.0f}",
-            TAG_VCPUS: f"{spec.resources.vcpus:g}", TAG_MEMORY: f"{spec.resources.memory_gb:g}",
-            TAG_GPUS: str(spec.resources.gpus), TAG_REQUESTED: f"{requested_at:.3f}"}
+    out = {TAG_RUN: spec.run_id, TAG_ROLE: spec.role, TAG_EXPIRES: f"{spec.expires_at:.0f}",
+           TAG_VCPUS: f"{spec.resources.vcpus:g}", TAG_MEMORY: f"{spec.resources.memory_gb:g}",
+           TAG_GPUS: str(spec.resources.gpus), TAG_REQUESTED: f"{requested_at:.3f}"}
+    if spec.resources.gpu_type:
+        out[TAG_GPU_TYPE] = spec.resources.gpu_type
+    return out
 
 
 def resources_from_tags(tag_map: Mapping[str, str]) -> Resources:
     return Resources(float(tag_map.get(TAG_VCPUS, 1)), float(tag_map.get(TAG_MEMORY, 1)),
-                     int(tag_map.get(TAG_GPUS, 0)))
+                     int(tag_map.get(TAG_GPUS, 0)), tag_map.get(TAG_GPU_TYPE) or None)
+
+
+def number_tag(tag_map: Mapping[str, str], key: str) -> float | None:
+    """A tag's number; None when it is missing or someone wrote something else there."""
+    try:
+        return float(tag_map[key])
+    except (KeyError, ValueError):
+        return None
 
 
 def container_group(spec: LaunchSpec, name: str, options: AzureOptions,

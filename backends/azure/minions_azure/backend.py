@@ -2,11 +2,28 @@
 
 Each instance is one container group (restart policy Never) with the
 runtime's gRPC port on a public IP (or a private IP in a delegated subnet),
-the run token and TLS key as secure environment variables, and tags that
-carry the run id, role and expiry. A GPU learner is a Container Apps job on a
-serverless GPU workload profile (`learner_kind = "containerapps"`, aca.py).
-The SDK clients are the real ones; `endpoint`, `ca_bundle` and
-`static_token` point them at a local ARM emulator in tests.
+the spec's secrets (the run token, the TLS pair) as secure environment
+variables, and tags that carry the run id, role and expiry, which is how
+`find` sees a run's groups after a driver crash. A GPU learner is a
+Container Apps job on a serverless GPU workload profile
+(`learner_kind = "containerapps"`, aca.py). The SDK clients are the real
+ones; `endpoint`, `ca_bundle` and `static_token` point them at a local ARM
+emulator in tests.
+
+`observe` reads one GET per handle, up to OBSERVE_WORKERS at once: ARM's list
+of a resource group's container groups leaves out their instance views (the
+container's state, exit code and events), and those are what say whether a
+function runs or why it stopped. A gone group is STOPPED; a stopped or failed
+one says why: ARM's error for its create when this backend placed it (a bad
+image: InaccessibleImage), the container's exit code and events, and the tail
+of its log. A job is observed by one GET of its execution.
+
+A job's execution starts on the first `observe` that finds the job
+provisioned (`place` returns at once, and a job cannot start before ARM has
+created it); only the backend that placed a job starts it. `interrupted` is
+always False: ACI gives Spot capacity only to groups without inbound
+connectivity (SpotPriorityContainerGroupNotSupportedForInboundConnectivity),
+and every function here serves on an inbound port, so nothing is ever Spot.
 """
 
 from __future__ import annotations
@@ -14,8 +31,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from azure.core.exceptions import AzureError, ResourceNotFoundError
@@ -25,13 +44,13 @@ from minions.backend import (
     Backend,
     BackendContext,
     Check,
-    Instance,
+    Handle,
     InstanceState,
     LaunchSpec,
+    Observation,
     PriceSheet,
     Resources,
 )
-from minions.client import wait_serving
 from minions.errors import BackendError, LaunchError, MinionsError
 from minions_azure import aca, aci
 from minions_azure.arm import (
@@ -46,7 +65,12 @@ from minions_azure.prices import aca_gpu_sheet, price_sheet
 
 log = logging.getLogger("minions.azure")
 KIND_ACI, KIND_ACA = "aci", "containerapps"
+GONE = (InstanceState.STOPPED, InstanceState.FAILED)
 DELETE_TIMEOUT_S = 120.0
+OBSERVE_WORKERS = 8
+"""GETs one `observe` runs at once (ARM allows a subscription some 25 reads a second)."""
+FAILURE_WAIT_S = 5.0
+"""How long a failed group's create operation is waited for: its error has ARM's code."""
 
 
 class AzureBackend(Backend):
@@ -61,7 +85,22 @@ class AzureBackend(Backend):
                                  self.options.create_spacing_s)
         self._aci: Any = None
         self._aca: Any = None
+        self._observer: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
+        """Guards the clients, the observer and the three maps below."""
         self._creates: dict[str, LROPoller[Any]] = {}
+        """Create operations of what this backend placed, until they succeed."""
+        self._executions: dict[str, str] = {}
+        """The execution of each job, once started (or found)."""
+        self._stopping: set[str] = set()
+        """Jobs stop() was asked for: none of them is started after that."""
+        self._start_lock = threading.Lock()
+        """Held while a job's execution starts, so it starts once, and never after stop()."""
+
+    @property
+    def observe_interval_s(self) -> float:  # type: ignore[override]
+        """The core polls `observe` as often as a starting group is polled here."""
+        return max(0.05, self.options.poll_interval_s)
 
     @property
     def retries(self) -> int:
@@ -70,24 +109,26 @@ class AzureBackend(Backend):
 
     # ------------------------------------------------------------------ clients
     def _aci_client(self) -> Any:
-        if self._aci is None:
-            from azure.mgmt.containerinstance import ContainerInstanceManagementClient
+        with self._lock:
+            if self._aci is None:
+                from azure.mgmt.containerinstance import ContainerInstanceManagementClient
 
-            self.options.require_target()
-            self._aci = ContainerInstanceManagementClient(
-                make_credential(self.options), self.options.subscription_id,
-                **client_kwargs(self.options))
-        return self._aci
+                self.options.require_target()
+                self._aci = ContainerInstanceManagementClient(
+                    make_credential(self.options), self.options.subscription_id,
+                    **client_kwargs(self.options))
+            return self._aci
 
     def _aca_client(self) -> Any:
-        if self._aca is None:
-            from azure.mgmt.appcontainers import ContainerAppsAPIClient
+        with self._lock:
+            if self._aca is None:
+                from azure.mgmt.appcontainers import ContainerAppsAPIClient
 
-            self.options.require_target()
-            self._aca = ContainerAppsAPIClient(
-                make_credential(self.options), self.options.subscription_id,
-                **client_kwargs(self.options))
-        return self._aca
+                self.options.require_target()
+                self._aca = ContainerAppsAPIClient(
+                    make_credential(self.options), self.options.subscription_id,
+                    **client_kwargs(self.options))
+            return self._aca
 
     def _arm(self, what: str, fn: Callable[[], Any]) -> Any:
         return self.retrier.call(what, fn)
@@ -95,78 +136,62 @@ class AzureBackend(Backend):
     def _uses_jobs(self, role: str) -> bool:
         return role == "learner" and self.options.learner_kind == KIND_ACA
 
-    # ------------------------------------------------------------------ verbs
+    # ------------------------------------------------------------------ prices
     def price_sheet(self) -> PriceSheet:
-        return price_sheet(self.options)
+        return price_sheet()
 
     def price_sheet_for(self, role: str) -> PriceSheet:
         """A GPU learner runs on Container Apps and is billed at its rates."""
-        if role == "learner" and self.options.learner_kind == "containerapps":
+        if self._uses_jobs(role):
             return aca_gpu_sheet(self.options)
-        return price_sheet(self.options)
+        return price_sheet()
 
-    def launch(self, specs: Sequence[LaunchSpec]) -> list[Instance]:
+    # ------------------------------------------------------------------ place
+    def place(self, specs: Sequence[LaunchSpec]) -> list[Handle]:
         self.options.require_target()
         self.options.require_image()
-        started: list[Instance] = []
+        placed: list[Handle] = []
         try:
             for spec in specs:
-                started.append(self._start(spec))
+                placed.append(self._place(spec))
         except (MinionsError, AzureError) as exc:
-            self.terminate(started)
+            self.stop(placed)
             if isinstance(exc, MinionsError):
                 raise
             raise launch_error(exc, "creating a container group") from None
-        return started
+        return placed
 
-    def _start(self, spec: LaunchSpec) -> Instance:
-        requested_at = time.time()
+    def _place(self, spec: LaunchSpec) -> Handle:
+        requested_at = round(time.time(), 3)  # as its tag says: a found handle is the same
         if self._uses_jobs(spec.role):
+            kind = KIND_ACA
             name = aci.group_name(spec.run_id[:12], spec.role)[:32]
             model: Any = aca.job(spec, name, self.options, requested_at,
                                  int(max(60.0, spec.expires_at - requested_at)))
-            kind = KIND_ACA
         else:
+            kind = KIND_ACI
             name = aci.group_name(spec.run_id, spec.role)
             model = aci.container_group(spec, name, self.options, requested_at)
-            kind = KIND_ACI
         self.pacer.acquire()
+        rg = self.options.resource_group
         try:
             if kind == KIND_ACA:
+                client = self._aca_client()
                 poller = self._arm(f"create job {name}", lambda: (
-                    self._aca_client().jobs.begin_create_or_update(
-                        self.options.resource_group, name, model)))
+                    client.jobs.begin_create_or_update(rg, name, model)))
             else:
+                groups = self._aci_client().container_groups
                 poller = self._arm(f"create group {name}", lambda: (
-                    self._aci_client().container_groups.begin_create_or_update(
-                        self.options.resource_group, name, model)))
+                    groups.begin_create_or_update(rg, name, model)))
         except AzureError as exc:
             # a create that failed after ARM took it must not be left behind either
             self._delete(kind, name, None)
             raise launch_error(exc, f"creating {name}") from None
-        self._creates[name] = poller
+        with self._lock:
+            self._creates[name] = poller
         log.info("requested %s %s for run %s (%s)", kind, name, spec.run_id, spec.role)
-        return Instance(name, spec.run_id, spec.role, spec.resources, InstanceState.PENDING,
-                        requested_at, details={"kind": kind, "arm_retries": self.retries})
-
-    def wait_ready(self, instance: Instance, timeout_s: float) -> Instance:
-        deadline = time.monotonic() + timeout_s
-        name = instance.instance_id
-        poller = self._creates.pop(name, None)
-        if instance.details.get("kind") == KIND_ACA:
-            # the job must exist before it can start
-            wait_s = max(0.1, deadline - time.monotonic())
-            if poller is not None and not self._provisioned(poller, name, wait_s):
-                raise LaunchError(f"job {name} was not provisioned in {timeout_s:g} s")
-            address = self._start_execution(instance, deadline)
-        else:
-            address = self._wait_group_running(instance, deadline, timeout_s, poller)
-        wait_serving(address, self.context.token or "", max(0.1, deadline - time.monotonic()),
-                     alive=self._death_watch(instance), tls_cert=self.context.tls_cert)
-        instance.address = address
-        instance.state = InstanceState.RUNNING
-        instance.details["arm_retries"] = self.retries
-        return instance
+        return Handle(name, spec.run_id, spec.role, spec.resources, requested_at,
+                      spec.expires_at, {"kind": kind})
 
     @staticmethod
     def _provisioned(poller: LROPoller[Any], name: str, wait_s: float = 0.0) -> bool:
@@ -181,100 +206,132 @@ class AzureBackend(Backend):
             return True
         return poller.done()
 
-    def _wait_group_running(self, instance: Instance, deadline: float, timeout_s: float,
-                            poller: LROPoller[Any] | None) -> str:
-        """Poll the group until it runs: ACI may run it before ARM's create operation ends."""
-        name = instance.instance_id
-        while True:
-            if poller is not None and poller.done():
-                self._provisioned(poller, name)
-                poller = None
-            group = self._get_group(name)
-            if group is None:
-                raise LaunchError(f"container group {name} is gone (deleted while starting)")
-            state, why = aci.group_state(group)
-            address = aci.group_address(group)
-            if state == InstanceState.RUNNING and address:
-                return address
-            if state in (InstanceState.STOPPED, InstanceState.FAILED):
-                if poller is not None:  # ARM's operation has the reason, in its error code
-                    self._provisioned(poller, name, min(5.0, max(0.1, deadline - time.monotonic())))
-                raise LaunchError(f"container group {name}: {why}; its log ends:\n"
-                                  f"{self._logs(name)}")
-            if time.monotonic() > deadline:
-                raise LaunchError(
-                    f"container group {name} did not start in {timeout_s:g} s ({why}). Fix: "
-                    "the region may be short of capacity (try another backend.azure.region) "
-                    "or the image is slow to pull (keep it small, or raise "
-                    "--launch-timeout-s)")
-            time.sleep(self.options.poll_interval_s)
+    # ------------------------------------------------------------------ observe
+    def observe(self, handles: Sequence[Handle]) -> list[Observation]:
+        if len(handles) <= 1:
+            return [self._observe(h) for h in handles]
+        with self._lock:
+            if self._observer is None:
+                self._observer = ThreadPoolExecutor(OBSERVE_WORKERS, "azure-observe")
+            observer = self._observer
+        return list(observer.map(self._observe, handles))
 
-    def _start_execution(self, instance: Instance, deadline: float) -> str:
-        name = instance.instance_id
+    def _observe(self, handle: Handle) -> Observation:
+        if handle.private.get("kind") == KIND_ACA:
+            return self._observe_job(handle)
+        return self._observe_group(handle)
+
+    def _observe_group(self, handle: Handle) -> Observation:
+        name = handle.instance_id
+        group = self._get_group(name)
+        with self._lock:
+            poller = self._creates.get(name)
+            if group is None:
+                self._creates.pop(name, None)
+        if group is None:
+            return Observation(InstanceState.STOPPED,
+                               reason=f"container group {name} is gone (it was deleted)")
+        state, why = aci.group_state(group)
+        if poller is not None and (poller.done() or state in GONE):
+            try:  # ARM's operation has the reason of a failed create, in its error code
+                done = self._provisioned(poller, name, FAILURE_WAIT_S if state in GONE else 0.0)
+            except LaunchError as exc:
+                return Observation(InstanceState.FAILED, reason=str(exc))
+            if done:
+                with self._lock:
+                    self._creates.pop(name, None)
+        if state == InstanceState.RUNNING:
+            return Observation(state, aci.group_address(group))
+        if state in GONE:
+            return Observation(state, reason=f"container group {name}: {why}; its log ends:\n"
+                                             f"{self._logs(name)}")
+        return Observation(state, reason=f"container group {name}: {why}")
+
+    def _observe_job(self, handle: Handle) -> Observation:
+        name = handle.instance_id
+        with self._lock:
+            execution = handle.private.get("execution") or self._executions.get(name)
+        if not execution:
+            found = self._execution(handle)
+            if isinstance(found, Observation):
+                return found
+            execution = found
         client, rg = self._aca_client(), self.options.resource_group
-        execution_name = instance.details.get("execution")
-        if not execution_name:
+        try:
+            run = self._arm(f"get execution {execution}",
+                            lambda: client.job_execution(rg, name, execution))
+        except ResourceNotFoundError:
+            return Observation(InstanceState.STOPPED, reason=f"GPU learner job {name} is gone "
+                                                             f"(its execution {execution} too)")
+        except AzureError as exc:
+            raise BackendError(explain(exc, f"reading execution {execution} of job {name}")
+                               ) from None
+        state, why = aca.execution_state(run)
+        if state == InstanceState.RUNNING:
+            return Observation(state, self.options.learner_address)
+        fix = (" (if it stays so, check the GPU quota of the Container Apps environment)"
+               if state == InstanceState.PENDING else "")
+        return Observation(state, reason=f"GPU learner job {name}: {why}{fix}")
+
+    def _execution(self, handle: Handle) -> str | Observation:
+        """The job's execution, started here once ARM has provisioned a job this backend
+        placed; for one another driver placed, the execution it started. An Observation
+        when there is none (yet)."""
+        name = handle.instance_id
+        with self._lock:
+            poller, stopping = self._creates.get(name), name in self._stopping
+        if poller is None and not stopping:
+            return self._listed_execution(name)
+        try:
+            if poller is not None and not self._provisioned(poller, name):
+                return Observation(InstanceState.PENDING, reason=f"job {name} is being created")
+        except LaunchError as exc:
+            return Observation(InstanceState.FAILED, reason=str(exc))
+        with self._start_lock:
+            with self._lock:
+                known, stopping = self._executions.get(name), name in self._stopping
+            if known:
+                return known
+            if stopping:
+                return Observation(InstanceState.STOPPED,
+                                   reason=f"job {name} was stopped before its execution started")
+            client, rg = self._aca_client(), self.options.resource_group
             try:
                 started = self._arm(f"start job {name}",
                                     lambda: client.jobs.begin_start(rg, name).result())
-            except AzureError as exc:
-                raise launch_error(exc, f"starting job {name}") from None
-            execution_name = started.name
-            instance.details["execution"] = execution_name
-        while True:
-            execution = self._arm(f"get execution {execution_name}",
-                                  lambda: client.job_execution(rg, name, execution_name))
-            state, why = aca.execution_state(execution)
-            if state == InstanceState.RUNNING:
-                return self.options.learner_address
-            if state in (InstanceState.STOPPED, InstanceState.FAILED):
-                raise LaunchError(f"GPU learner job {name}: {why}")
-            if time.monotonic() > deadline:
-                raise LaunchError(f"GPU learner job {name} did not start in time ({why}). Fix: "
-                                  "check the GPU quota of the Container Apps environment")
-            time.sleep(self.options.poll_interval_s)
-
-    def _death_watch(self, instance: Instance) -> Callable[[], str | None]:
-        """For wait_serving: why the instance died, asked of ARM at most once per poll interval."""
-        last = [0.0]
-
-        def dead() -> str | None:
-            now = time.monotonic()
-            if now - last[0] < max(0.2, self.options.poll_interval_s):
-                return None
-            last[0] = now
-            state, why = self._state(instance)
-            if state in (InstanceState.STOPPED, InstanceState.FAILED):
-                logs = self._logs(instance.instance_id) if instance.details.get(
-                    "kind") != KIND_ACA else ""
-                return f"{instance.instance_id}: {why}" + (f"; its log ends:\n{logs}"
-                                                           if logs else "")
-            return None
-        return dead
-
-    def _state(self, instance: Instance) -> tuple[InstanceState, str]:
-        name = instance.instance_id
-        if instance.details.get("kind") == KIND_ACA:
-            execution = instance.details.get("execution")
-            try:
-                job = self._arm(f"get job {name}", lambda: self._aca_client().jobs.get(
-                    self.options.resource_group, name))
-                if not execution:
-                    return InstanceState.PENDING, f"job {job.name} has no execution yet"
-                return aca.execution_state(self._arm(
-                    f"get execution {execution}", lambda: self._aca_client().job_execution(
-                        self.options.resource_group, name, execution)))
             except ResourceNotFoundError:
-                return InstanceState.STOPPED, "the job is gone"
-        group = self._get_group(name)
-        if group is None:
-            return InstanceState.STOPPED, "the group is gone"
-        return aci.group_state(group)
+                return Observation(InstanceState.STOPPED, reason=f"job {name} is gone")
+            except AzureError as exc:
+                return Observation(InstanceState.FAILED,
+                                   reason=explain(exc, f"starting GPU learner job {name}"))
+            with self._lock:
+                self._executions[name] = started.name
+                self._creates.pop(name, None)
+        log.info("started execution %s of job %s", started.name, name)
+        return str(started.name)
+
+    def _listed_execution(self, name: str) -> str | Observation:
+        client, rg = self._aca_client(), self.options.resource_group
+        try:
+            executions = self._arm(f"list executions of {name}",
+                                   lambda: list(client.jobs_executions.list(rg, name)))
+        except ResourceNotFoundError:
+            return Observation(InstanceState.STOPPED, reason=f"job {name} is gone")
+        except AzureError as exc:
+            raise BackendError(explain(exc, f"listing the executions of job {name}")) from None
+        latest = aca.latest_execution(executions)
+        if latest is None or not latest.name:
+            return Observation(InstanceState.PENDING, reason=f"job {name} has no execution: "
+                               "the driver that placed it never started one")
+        with self._lock:
+            self._executions[name] = latest.name
+        return str(latest.name)
 
     def _get_group(self, name: str) -> Any:
+        groups = self._aci_client().container_groups
         try:
-            return self._arm(f"get group {name}", lambda: self._aci_client().container_groups.get(
-                self.options.resource_group, name))
+            return self._arm(f"get group {name}",
+                             lambda: groups.get(self.options.resource_group, name))
         except ResourceNotFoundError:
             return None
         except AzureError as exc:
@@ -288,26 +345,29 @@ class AzureBackend(Backend):
             return "(no logs)"
         return (logs.content or "(empty)")[-1500:]
 
-    def status(self, instance: Instance) -> InstanceState:
-        return self._state(instance)[0]
-
-    def terminate(self, instances: Sequence[Instance]) -> None:
+    # ------------------------------------------------------------------ stop
+    def stop(self, handles: Sequence[Handle]) -> None:
         pending = []
-        for instance in instances:
-            self._creates.pop(instance.instance_id, None)
-            kind = instance.details.get("kind", KIND_ACI)
-            poller = self._delete(kind, instance.instance_id, instance.details.get("execution"))
+        for handle in handles:
+            name, kind = handle.instance_id, handle.private.get("kind", KIND_ACI)
+            starting = self._start_lock if kind == KIND_ACA else contextlib.nullcontext()
+            with starting, self._lock:  # a job being started is stopped once it has started
+                self._creates.pop(name, None)
+                execution: str | None = (self._executions.pop(name, None)
+                                         or handle.private.get("execution"))
+                if kind == KIND_ACA:
+                    self._stopping.add(name)
+            poller = self._delete(kind, name, execution)
             if poller is not None:
-                pending.append((instance, poller))
-            instance.state = InstanceState.STOPPED
+                pending.append((name, poller))
         deadline = time.monotonic() + DELETE_TIMEOUT_S
-        for instance, poller in pending:
+        for name, poller in pending:
             try:
                 poller.result(timeout=max(0.1, deadline - time.monotonic()))
             except ResourceNotFoundError:
                 pass
             except AzureError as exc:
-                log.warning("%s", explain(exc, f"deleting {instance.instance_id}"))
+                log.warning("%s", explain(exc, f"deleting {name}"))
 
     def _delete(self, kind: str, name: str, execution: str | None) -> LROPoller[Any] | None:
         """Start deleting a group or job; None when it is already gone. Never raises."""
@@ -322,48 +382,45 @@ class AzureBackend(Backend):
                 poller: LROPoller[Any] = self._arm(
                     f"delete job {name}", lambda: client.jobs.begin_delete(rg, name))
             else:
-                poller = self._arm(f"delete group {name}", lambda: (
-                    self._aci_client().container_groups.begin_delete(rg, name)))
+                groups = self._aci_client().container_groups
+                poller = self._arm(f"delete group {name}",
+                                   lambda: groups.begin_delete(rg, name))
         except ResourceNotFoundError:
             return None
-        except AzureError as exc:
-            log.warning("%s", explain(exc, f"deleting {name}"))
+        except (AzureError, MinionsError) as exc:
+            log.warning("%s", explain(exc, f"deleting {name}") if isinstance(exc, AzureError)
+                        else f"deleting {name}: {exc}")
             return None
         return poller
 
-    def list_instances(self, run_id: str | None = None) -> list[Instance]:
+    # ------------------------------------------------------------------ find
+    def find(self, run_id: str | None = None) -> list[Handle]:
         rg = self.options.resource_group
-        found: list[Instance] = []
+        found: list[Handle] = []
         try:
             groups = self._arm("list groups", lambda: list(
                 self._aci_client().container_groups.list_by_resource_group(rg)))
-            for group in groups:
-                instance = self._listed(group.name, group.tags or {}, KIND_ACI, run_id)
-                if instance is not None:
-                    instance.state, _ = aci.group_state(group)
-                    instance.address = aci.group_address(group)
-                    found.append(instance)
+            found += [h for g in groups
+                      if (h := self._found(g.name, g.tags or {}, KIND_ACI, run_id))]
             if self.options.learner_kind == KIND_ACA:
                 jobs = self._arm("list jobs", lambda: list(
                     self._aca_client().jobs.list_by_resource_group(rg)))
-                for job in jobs:
-                    instance = self._listed(job.name, job.tags or {}, KIND_ACA, run_id)
-                    if instance is not None:
-                        found.append(instance)
+                found += [h for j in jobs
+                          if (h := self._found(j.name, j.tags or {}, KIND_ACA, run_id))]
         except AzureError as exc:
             raise BackendError(explain(exc, "listing the run's container groups")) from None
         return found
 
     @staticmethod
-    def _listed(name: str, tag_map: dict[str, str], kind: str,
-                run_id: str | None) -> Instance | None:
+    def _found(name: str, tag_map: dict[str, str], kind: str,
+               run_id: str | None) -> Handle | None:
         run = tag_map.get(aci.TAG_RUN)
         if run is None or (run_id is not None and run != run_id):
             return None
-        return Instance(name, run, tag_map.get(aci.TAG_ROLE, "actor"),
-                        aci.resources_from_tags(tag_map), InstanceState.PENDING,
-                        float(tag_map.get(aci.TAG_REQUESTED, 0.0)),
-                        details={"kind": kind, "expires_at": tag_map.get(aci.TAG_EXPIRES)})
+        return Handle(name, run, tag_map.get(aci.TAG_ROLE, "actor"),
+                      aci.resources_from_tags(tag_map),
+                      aci.number_tag(tag_map, aci.TAG_REQUESTED) or 0.0,
+                      aci.number_tag(tag_map, aci.TAG_EXPIRES), {"kind": kind})
 
     # ------------------------------------------------------------------ quotas
     def quota(self) -> dict[str, tuple[float, float]]:
@@ -403,7 +460,11 @@ class AzureBackend(Backend):
         return run_checks(self)
 
     def close(self) -> None:
-        for client in (self._aci, self._aca):
+        with self._lock:
+            clients, self._aci, self._aca = (self._aci, self._aca), None, None
+            observer, self._observer = self._observer, None
+        if observer is not None:
+            observer.shutdown(wait=True)
+        for client in clients:
             if client is not None:
                 client.close()
-        self._aci = self._aca = None

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlparse
 
-from minions.config import backend_options
+from minions.config import plugin_options
 from minions.errors import ConfigError
 
 SECTION = "backend.azure"
@@ -30,6 +30,8 @@ GPU_PROFILES = {
     "T4": "Consumption-GPU-NC8as-T4",
     "A100": "Consumption-GPU-NC24-A100",
 }
+MOVED_PRICES = {"vcpu_second": "vcpu_hour", "gb_second": "gb_hour", "gpu_second": "gpu_hour"}
+"""Price options of old, now the core's `[backend.azure.prices]` table (backend_tables.py)."""
 _NAME = re.compile(r"^[A-Za-z0-9._()-]{1,90}$")
 
 
@@ -91,16 +93,17 @@ class AzureOptions:
     """A fixed bearer token instead of DefaultAzureCredential: loopback endpoints only."""
     doctor_probe: bool = True
     """`minions doctor` pulls the image in a short probe group (costs a few seconds)."""
-    vcpu_second: float | None = None
-    gb_second: float | None = None
-    gpu_second: float | None = None
-    """Price overrides per second (default: the dated sheet in prices.py)."""
 
     # ------------------------------------------------------------------ loading
     @classmethod
     def from_mapping(cls, raw: Mapping[str, Any],
                      env: Mapping[str, str] | None = None) -> AzureOptions:
-        options = backend_options(cls, SECTION, raw, os.environ if env is None else env,
+        moved = sorted(set(raw) & set(MOVED_PRICES))
+        if moved:
+            raise ConfigError(f"{SECTION}.{moved[0]}", "is no longer an option of the backend",
+                              f"give prices per hour in [{SECTION}.prices] instead: "
+                              f"{MOVED_PRICES[moved[0]]} = (your price per second) x 3600")
+        options = plugin_options(cls, SECTION, raw, os.environ if env is None else env,
                                   ENV_PREFIX, {"subscription_id": ("AZURE_SUBSCRIPTION_ID",)})
         options.check()
         return options
@@ -121,10 +124,6 @@ class AzureOptions:
         for name in ("max_cores", "create_spacing_s", "retry_max_wait_s", "poll_interval_s"):
             if getattr(self, name) < 0:
                 raise ConfigError(where + name, "must be >= 0")
-        for name in ("vcpu_second", "gb_second", "gpu_second"):
-            value = getattr(self, name)
-            if value is not None and value < 0:
-                raise ConfigError(where + name, f"{value!r} must be a price >= 0")
         if self.resource_group and not _NAME.match(self.resource_group):
             raise ConfigError(where + "resource_group", f"{self.resource_group!r} is not a "
                               "resource group name (1-90 letters, digits, . _ - ( ))")

@@ -2,8 +2,10 @@
 
 The prices were recorded by hand from Azure's public pricing pages (they are
 not fetched at run time, and they change): Linux, pay-as-you-go, East US, in
-USD. Check the pages for your region and override with the `vcpu_second`,
-`gb_second` and `gpu_second` options of `[backend.azure]`.
+USD. Check the pages for your region and override them in the run's config
+file: `[backend.azure.prices]` (`vcpu_hour`, `gb_hour`, `gpu_hour`, USD per
+hour), or `[backend.azure.prices.learner]` for the GPU learner alone; the core
+applies them (minions/backend_tables.py).
 
 Both services bill per second from the start of the image pull until the
 container stops; neither has a minimum duration.
@@ -35,22 +37,11 @@ def aca_gpu_sheet(options: AzureOptions) -> PriceSheet:
     return PriceSheet(
         name=f"Azure Container Apps ({options.gpu_type} serverless GPU, consumption)",
         vcpu_second=ACA_VCPU_SECOND, gb_second=ACA_GIB_SECOND * GIB_PER_GB,
-        gpu_second=options.gpu_second if options.gpu_second is not None
-        else ACA_GPU_SECOND[options.gpu_type],
+        gpu_second=ACA_GPU_SECOND[options.gpu_type],
         granularity_s=1.0, minimum_s=0.0, as_of="2024-11", source=ACA_SOURCE,
     )
 
 
-def price_sheet(options: AzureOptions) -> PriceSheet:
-    """The ACI sheet (actors, a CPU learner), with the `[backend.azure]` overrides."""
-    base = ACI_LINUX_EAST_US
-    if all(v is None for v in (options.vcpu_second, options.gb_second, options.gpu_second)):
-        return base
-    return PriceSheet(
-        name=base.name + " (prices from [backend.azure])",
-        vcpu_second=options.vcpu_second if options.vcpu_second is not None else base.vcpu_second,
-        gb_second=options.gb_second if options.gb_second is not None else base.gb_second,
-        gpu_second=options.gpu_second if options.gpu_second is not None else 0.0,
-        granularity_s=1.0, minimum_s=0.0, as_of="config",
-        source="[backend.azure] in the run's config file",
-    )
+def price_sheet() -> PriceSheet:
+    """The ACI sheet: actors, and a CPU learner."""
+    return ACI_LINUX_EAST_US

@@ -2,8 +2,8 @@
 
 An HTTPS server on 127.0.0.1 (certificate from trustme) that answers
 Microsoft.ContainerInstance container groups (create, get, list, delete,
-logs, region usage) and Microsoft.App jobs (create, get, list, start, get
-and stop an execution, delete), with ARM's long-running-operation protocol:
+logs, region usage) and Microsoft.App jobs (create, get, list, start, list,
+get and stop executions, delete), with ARM's long-running-operation protocol:
 a create answers 201 with an Azure-AsyncOperation URL to poll, a delete or
 stop 202 with a Location URL. Errors have ARM's body,
 `{"error": {"code", "message"}}`.
@@ -43,7 +43,6 @@ from typing import Any
 import trustme
 
 from minions.backend import BackendContext
-from minions.testing.backend_contract import contract_certificate, contract_token
 from minions_azure import AzureBackend
 
 ARM_TOKEN = "emulator-arm-token-not-a-secret"
@@ -68,6 +67,7 @@ ROUTES: list[tuple[str, str, str]] = [
     ("POST", RG + r"/providers/Microsoft.App/jobs/(?P<name>[^/]+)/start", "start_job"),
     ("GET", RG + r"/providers/Microsoft.App/jobs/(?P<name>[^/]+)/executions/(?P<exe>[^/]+)",
      "get_execution"),
+    ("GET", RG + r"/providers/Microsoft.App/jobs/(?P<name>[^/]+)/executions", "list_executions"),
     ("POST", RG + r"/providers/Microsoft.App/jobs/(?P<name>[^/]+)/executions/(?P<exe>[^/]+)"
      r"/stop", "stop_execution"),
 ]
@@ -364,6 +364,7 @@ class ArmEmulator:
             cred.pop("password", None)
         code = runtime.exit_code()
         port = runtime.port()
+        current: dict[str, Any]
         if runtime.process is None:
             current = {"state": "Waiting", "detailStatus": "Pulling image"}
             group_state = "Pending"
@@ -487,16 +488,26 @@ class ArmEmulator:
         self.executions.setdefault(f"{rg.lower()}/{name}", {})[execution] = runtime
         return 200, {"name": execution, "id": f"{job['id']}/executions/{execution}"}, {}
 
+    def _execution_view(self, rg: str, name: str, exe: str, runtime: Runtime) -> dict[str, Any]:
+        code = runtime.exit_code()
+        status = ("Stopped" if runtime.stopped else "Running" if code is None
+                  else "Succeeded" if code == 0 else "Failed")
+        started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(runtime.started))
+        return {"name": exe, "id": f"{self._job(rg, name)['id']}/executions/{exe}",
+                "properties": {"status": status, "startTime": started}}
+
     def _get_execution(self, _: Any, sub: str, rg: str, name: str,
                        exe: str) -> tuple[int, Any, dict]:
         runtime = self.executions.get(f"{rg.lower()}/{name}", {}).get(exe)
         if runtime is None:
             raise ArmError(404, "ResourceNotFound", f"execution '{exe}' not found")
-        code = runtime.exit_code()
-        status = ("Stopped" if runtime.stopped else "Running" if code is None
-                  else "Succeeded" if code == 0 else "Failed")
-        return 200, {"name": exe, "id": f"{self._job(rg, name)['id']}/executions/{exe}",
-                     "properties": {"status": status}}, {}
+        return 200, self._execution_view(rg, name, exe, runtime), {}
+
+    def _list_executions(self, _: Any, sub: str, rg: str, name: str) -> tuple[int, Any, dict]:
+        self._job(rg, name)
+        runs = self.executions.get(f"{rg.lower()}/{name}", {})
+        return 200, {"value": [self._execution_view(rg, name, exe, runtime)
+                               for exe, runtime in runs.items()]}, {}
 
     def _stop_execution(self, _: Any, sub: str, rg: str, name: str,
                         exe: str) -> tuple[int, Any, dict]:
@@ -553,10 +564,10 @@ def _handler(emulator: ArmEmulator) -> type[BaseHTTPRequestHandler]:
 
 def make_backend(emulator: ArmEmulator, tmp_path: Path, run_id: str = "contract",
                  **options: object) -> AzureBackend:
-    """An AzureBackend with the real SDK clients pointed at `emulator`, TLS on.
+    """An AzureBackend with the real SDK clients pointed at `emulator` (it serves TLS: the
+    specs carry the certificate, `contract_credentials` pins it).
 
     Here, not in conftest.py: the AWS tests have a conftest too, and a
     `from conftest import ...` would get whichever was imported first."""
-    return AzureBackend(BackendContext(
-        runs_root=tmp_path / "runs", run_id=run_id, token=contract_token(),
-        tls_cert=contract_certificate().cert_pem, options=emulator.options(**options)))
+    return AzureBackend(BackendContext(runs_root=tmp_path / "runs", run_id=run_id,
+                                       options=emulator.options(**options)))

@@ -26,5 +26,5 @@ def emulator(tmp_path: Path) -> Iterator[ArmEmulator]:
 def azure(emulator: ArmEmulator, tmp_path: Path) -> Iterator[AzureBackend]:
     backend = make_backend(emulator, tmp_path)
     yield backend
-    backend.terminate(backend.list_instances(None))
+    backend.stop(backend.find(None))
     backend.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import time
 from dataclasses import replace
@@ -13,9 +14,17 @@ from typing import Any
 import pytest
 from arm_emulator import ArmEmulator, make_backend
 
-from minions.backend import InstanceState, Resources
+from minions.backend import InstanceState, Resources, platform_environment
+from minions.backend_tables import open_backend
 from minions.errors import ConfigError, LaunchError
-from minions.testing.backend_contract import contract_spec, contract_token, tiny_sample
+from minions.placement import wait_ready
+from minions.testing.backend_contract import (
+    contract_credentials,
+    contract_spec,
+    contract_token,
+    start,
+    tiny_sample,
+)
 from minions_azure import AzureBackend
 from minions_azure.arm import CreatePacer
 from minions_azure.config import AzureOptions
@@ -46,8 +55,8 @@ def strip_secure(value: Any) -> Any:
 
 def test_the_group_is_what_aci_needs(azure: AzureBackend, emulator: ArmEmulator) -> None:
     spec = contract_spec(azure)
-    [instance] = azure.launch([spec])
-    azure.wait_ready(instance, 60.0)
+    [ready] = start(azure, [spec])
+    name = ready.instance_id
     [body] = creates(emulator)
     props = body["properties"]
     assert props["restartPolicy"] == "Never" and props["osType"] == "Linux"
@@ -56,10 +65,14 @@ def test_the_group_is_what_aci_needs(azure: AzureBackend, emulator: ArmEmulator)
     container = props["containers"][0]["properties"]
     assert container["resources"]["requests"] == {"cpu": 1.0, "memoryInGB": 1.0}
     assert container["image"] == "minions.azurecr.io/minions:test"
-    secure = {v["name"] for v in container["environmentVariables"] if "secureValue" in v}
+    secure = {v["name"]: v["secureValue"] for v in container["environmentVariables"]
+              if "secureValue" in v}
     plain = {v["name"]: v["value"] for v in container["environmentVariables"] if "value" in v}
-    assert secure == {"MINIONS_TOKEN", "MINIONS_TLS_CERT", "MINIONS_TLS_KEY"}
-    assert plain["MINIONS_ROLE"] == "actor" and plain["MINIONS_PORT"] == "50051"
+    assert secure == spec.secrets and set(secure) == {
+        "MINIONS_TOKEN", "MINIONS_TLS_CERT", "MINIONS_TLS_KEY"}
+    # the core's environment, unchanged, plus only where the platform has it listen
+    assert plain == {**spec.environment, **platform_environment("0.0.0.0", 50051, name)}
+    assert plain["MINIONS_ROLE"] == "actor" and plain["MINIONS_HOST"] == "0.0.0.0"
     assert body["tags"]["minions-run"] == "contract" and body["tags"]["minions-role"] == "actor"
     assert float(body["tags"]["minions-expires-at"]) == pytest.approx(spec.expires_at, abs=1)
     assert body["location"] == "eastus"
@@ -71,8 +84,8 @@ def test_registry_identity_and_subnet(emulator: ArmEmulator, tmp_path: Path) -> 
     subnet = "/subscriptions/s/resourceGroups/minions-rg/providers/Microsoft.Network/vnet/s/x"
     backend = make_backend(emulator, tmp_path, registry_identity=identity,
                            registry_server="minions.azurecr.io", subnet_id=subnet)
-    [instance] = backend.launch([contract_spec(backend)])
-    backend.terminate([instance])
+    handles = backend.place([contract_spec(backend)])
+    backend.stop(handles)
     [body] = creates(emulator)
     assert body["identity"] == {"type": "UserAssigned", "userAssignedIdentities": {identity: {}}}
     assert body["properties"]["imageRegistryCredentials"] == [
@@ -86,9 +99,9 @@ def test_registry_password_goes_only_into_the_registry_credentials(
     backend = make_backend(emulator, tmp_path, registry_server="reg.example.io",
                            registry_username="puller", registry_password="pw-0123456789")
     assert "pw-0123456789" not in repr(backend.options)
-    [instance] = backend.launch([contract_spec(backend)])
-    view = backend._get_group(instance.instance_id)
-    backend.terminate([instance])
+    [handle] = backend.place([contract_spec(backend)])
+    view = backend._get_group(handle.instance_id)
+    backend.stop([handle])
     [body] = creates(emulator)
     assert body["properties"]["imageRegistryCredentials"] == [
         {"server": "reg.example.io", "username": "puller", "password": "pw-0123456789"}]
@@ -98,14 +111,14 @@ def test_registry_password_goes_only_into_the_registry_credentials(
 def test_throttling_is_retried_after_retry_after_and_counted(
         azure: AzureBackend, emulator: ArmEmulator, caplog: pytest.LogCaptureFixture) -> None:
     emulator.throttle("create_group", 2, retry_after=0.3)
-    start = time.monotonic()
+    began = time.monotonic()
     with caplog.at_level(logging.WARNING, logger="minions.azure"):
-        [instance] = azure.launch([contract_spec(azure)])
-        ready = azure.wait_ready(instance, 60.0)
-        assert time.monotonic() - start >= 0.6        # it waited what Retry-After asked, twice
-        assert ready.details["arm_retries"] == 2
+        [ready] = start(azure, [contract_spec(azure)])
+        assert time.monotonic() - began >= 0.6        # it waited what Retry-After asked, twice
+        assert azure.retries == 2
         emulator.fail("get_group", 1, status=503, code="ServerBusy")
-        assert azure.status(ready) == InstanceState.RUNNING
+        [seen] = azure.observe([ready.handle])
+        assert seen.state == InstanceState.RUNNING and seen.address == ready.address
     assert azure.retries == 3
     assert len(creates(emulator)) == 3
     assert sum("TooManyRequests" in r.message for r in caplog.records) == 2
@@ -115,9 +128,9 @@ def test_throttling_is_retried_after_retry_after_and_counted(
 def test_a_reset_connection_is_retried(azure: AzureBackend, emulator: ArmEmulator) -> None:
     emulator.reset("create_group", 1)
     emulator.reset("delete_group", 1)
-    [instance] = azure.launch([contract_spec(azure)])
+    handles = azure.place([contract_spec(azure)])
     assert azure.retries == 1
-    azure.terminate([instance])
+    azure.stop(handles)
     assert azure.retries == 2
     assert emulator.groups == {}
 
@@ -127,7 +140,7 @@ def test_resets_past_the_retries_are_a_launch_error(emulator: ArmEmulator,
     backend = make_backend(emulator, tmp_path, retry_attempts=2)
     emulator.reset("create_group", 2)
     with pytest.raises(LaunchError, match="could not reach Azure"):
-        backend.launch([contract_spec(backend)])
+        backend.place([contract_spec(backend)])
     assert backend.retries == 1 and emulator.groups == {}
 
 
@@ -136,7 +149,7 @@ def test_quota_error_is_not_retried_and_a_partial_launch_leaves_nothing(
     emulator.group_limit = 2
     specs = [contract_spec(azure) for _ in range(3)]
     with pytest.raises(LaunchError) as caught:
-        azure.launch(specs)
+        azure.place(specs)
     message = str(caught.value)
     assert "container group quota is used up" in message and "ContainerGroupQuotaReached" in message
     assert "Fix: delete leftovers (minions gc --backend azure --all)" in message
@@ -144,65 +157,74 @@ def test_quota_error_is_not_retried_and_a_partial_launch_leaves_nothing(
     assert azure.retries == 0
     assert emulator.groups == {}
     assert wait_until(lambda: emulator.live_processes() == [])
-    assert azure.list_instances(None) == []
+    assert azure.find(None) == []
 
 
 def test_core_quota_and_max_instances(azure: AzureBackend, emulator: ArmEmulator) -> None:
     emulator.core_limit = 9
     assert azure.max_instances(Resources(2.0, 4.0)) == 4
-    [instance] = azure.launch([replace(contract_spec(azure), resources=Resources(3.0, 1.0))])
+    handles = azure.place([replace(contract_spec(azure), resources=Resources(3.0, 1.0))])
     assert azure.max_instances(Resources(2.0, 4.0)) == 3
     assert azure.max_instances(Resources(1.0, 1.0)) == 6
     emulator.group_limit = 3
     assert azure.max_instances(Resources(0.5, 1.0)) == 2
     with pytest.raises(LaunchError, match="vCPU quota is used up"):
-        azure.launch([replace(contract_spec(azure), resources=Resources(7.0, 1.0))])
-    azure.terminate([instance])
+        azure.place([replace(contract_spec(azure), resources=Resources(7.0, 1.0))])
+    azure.stop(handles)
 
 
 def test_a_group_that_never_starts_is_reported_and_removed(
         azure: AzureBackend, emulator: ArmEmulator) -> None:
     emulator.never_start = 1
-    [instance] = azure.launch([contract_spec(azure)])
-    start = time.monotonic()
-    with pytest.raises(LaunchError, match=r"did not start in 1.5 s .*Waiting"):
-        azure.wait_ready(instance, 1.5)
-    assert time.monotonic() - start < 5.0
-    azure.terminate([instance])
+    handles = azure.place([contract_spec(azure)])
+    began = time.monotonic()
+    [result] = wait_ready(azure, handles, 1.5, contract_credentials(azure))
+    assert isinstance(result, LaunchError)
+    assert "was not running with an address after 1.5 s" in str(result)
+    assert time.monotonic() - began < 5.0
+    [seen] = azure.observe(handles)     # the platform's view says what it waits for
+    assert seen.state == InstanceState.PENDING and "Waiting (Pulling image)" in seen.reason
+    azure.stop(handles)
     assert emulator.groups == {}
-    assert azure.status(instance) == InstanceState.STOPPED
+    [seen] = azure.observe(handles)
+    assert seen.state == InstanceState.STOPPED and "is gone" in seen.reason
 
 
 def test_a_failed_provisioning_says_why_and_what_to_do(
         azure: AzureBackend, emulator: ArmEmulator) -> None:
     emulator.provisioning_errors.append(
         ("InaccessibleImage", "The image 'minions.azurecr.io/minions:test' is not accessible."))
-    [instance] = azure.launch([contract_spec(azure)])
-    with pytest.raises(LaunchError) as caught:
-        azure.wait_ready(instance, 30.0)
-    assert "ACI could not pull the image (InaccessibleImage: The image" in str(caught.value)
-    assert "Fix: check backend.azure.image" in str(caught.value)
-    azure.terminate([instance])
+    handles = azure.place([contract_spec(azure)])
+    [result] = wait_ready(azure, handles, 30.0, contract_credentials(azure))
+    assert isinstance(result, LaunchError)
+    assert "ACI could not pull the image (InaccessibleImage: The image" in str(result)
+    assert "Fix: check backend.azure.image" in str(result)
+    [seen] = azure.observe(handles)
+    assert seen.state == InstanceState.FAILED and "InaccessibleImage" in seen.reason
+    azure.stop(handles)
     assert emulator.groups == {}
 
 
 def test_a_crashed_function_reports_its_log(azure: AzureBackend) -> None:
-    [instance] = azure.launch([contract_spec(azure, MINIONS_MAX_LIFETIME_S="never")])
-    with pytest.raises(LaunchError, match=r"(?s)exited with code 2.*MINIONS_MAX_LIFETIME_S"):
-        azure.wait_ready(instance, 60.0)
-    azure.terminate([instance])
+    handles = azure.place([contract_spec(azure, MINIONS_MAX_LIFETIME_S="never")])
+    [result] = wait_ready(azure, handles, 60.0, contract_credentials(azure))
+    assert isinstance(result, LaunchError)
+    assert re.search(r"(?s)exited with code 2.*its log ends:.*MINIONS_MAX_LIFETIME_S",
+                     str(result)), result
+    [seen] = azure.observe(handles)
+    assert seen.state == InstanceState.STOPPED and not seen.interrupted
+    azure.stop(handles)
 
 
 def test_the_token_travels_only_as_a_secure_value(
         azure: AzureBackend, emulator: ArmEmulator, caplog: pytest.LogCaptureFixture) -> None:
     token = contract_token()
     with caplog.at_level(logging.DEBUG):
-        [instance] = azure.launch([contract_spec(azure)])
-        ready = azure.wait_ready(instance, 60.0)
-        assert tiny_sample(ready, token, azure.context.tls_cert) == 16
-        listed = azure.list_instances("contract")
-        azure.terminate([instance])
-    assert listed and all(token not in repr(i) for i in listed)
+        [ready] = start(azure, [contract_spec(azure)])
+        assert tiny_sample(ready, contract_credentials(azure)) == 16
+        listed = azure.find("contract")
+        azure.stop([ready.handle])
+    assert listed and all(token not in repr(h) for h in listed)
     bodies = emulator.bodies()
     assert any(token in b for b in bodies)               # it did travel: as a secure value
     assert all(token not in json.dumps(strip_secure(json.loads(b))) for b in bodies)
@@ -220,6 +242,9 @@ def test_options_are_checked_on_load(emulator: ArmEmulator) -> None:
     with pytest.raises(ConfigError, match="learner_address"):
         AzureOptions.from_mapping({"learner_kind": "containerapps",
                                    "containerapps_environment_id": "/x"})
+    with pytest.raises(ConfigError, match=r"vcpu_second.*no longer an option") as moved:
+        AzureOptions.from_mapping({"vcpu_second": 1e-5})
+    assert "[backend.azure.prices]" in moved.value.fix and "vcpu_hour" in moved.value.fix
     with pytest.raises(ConfigError, match=r"subscription_id.*is not set"):
         AzureOptions.from_mapping({}, env={}).require_target()
     env = {k: str(v) for k, v in emulator.environment().items()}
@@ -254,10 +279,24 @@ def test_gpu_learner_runs_as_a_container_apps_job(emulator: ArmEmulator, tmp_pat
                            learner_address=f"127.0.0.1:{free_port()}")
     # one vCPU: MINIONS_THREADS follows the vCPUs, and this machine has two cores
     spec = replace(contract_spec(backend, "learner"), resources=Resources(1.0, 2.5, 1, "A100"))
-    [instance] = backend.launch([spec])
-    ready = backend.wait_ready(instance, 60.0)
-    assert ready.state == InstanceState.RUNNING and backend.status(ready) == InstanceState.RUNNING
-    assert [i.instance_id for i in backend.list_instances("contract")] == [instance.instance_id]
+    [handle] = backend.place([spec])
+    assert emulator.executions == {}        # place returns at once: the job is not started yet
+    [ready] = wait_ready(backend, [handle], 60.0, contract_credentials(backend))
+    assert not isinstance(ready, LaunchError), ready
+    assert ready.address == backend.options.learner_address
+    [seen] = backend.observe([handle])
+    assert seen.state == InstanceState.RUNNING and seen.address == ready.address
+    [[execution]] = [list(runs) for runs in emulator.executions.values()]
+    [found] = backend.find("contract")
+    assert (found.instance_id, found.role, found.resources) == (
+        handle.instance_id, "learner", spec.resources)
+    # another driver (gc, a resumed run) sees the same execution and starts none of its own
+    other = make_backend(emulator, tmp_path, learner_kind="containerapps",
+                         containerapps_environment_id=env_id,
+                         learner_address=backend.options.learner_address)
+    [seen] = other.observe(other.find("contract"))
+    assert seen.state == InstanceState.RUNNING
+    other.close()
     [put] = [json.loads(r.body) for r in emulator.requests if "/Microsoft.App/jobs/" in r.path
              and r.method == "PUT"]
     props = put["properties"]
@@ -274,18 +313,18 @@ def test_gpu_learner_runs_as_a_container_apps_job(emulator: ArmEmulator, tmp_pat
     learner_sheet = backend.price_sheet_for("learner")  # billed at Container Apps rates
     assert learner_sheet.gpu_second > 0 and "Container Apps" in learner_sheet.name
     assert backend.price_sheet_for("actor") == backend.price_sheet()
-    backend.terminate([ready])
+    backend.stop([handle])
     calls = [(r.method, r.path.rsplit("/", 1)[1]) for r in emulator.requests
              if "/Microsoft.App/jobs/" in r.path]
-    execution = ready.details["execution"]
     assert [c for c in calls if c[0] != "GET"] == [
-        ("PUT", instance.instance_id), ("POST", "start"), ("POST", "stop"),
-        ("DELETE", instance.instance_id)]
-    assert ("GET", execution) in calls
+        ("PUT", handle.instance_id), ("POST", "start"), ("POST", "stop"),
+        ("DELETE", handle.instance_id)]
+    assert ("GET", execution) in calls and ("GET", "executions") in calls
     assert emulator.jobs == {}
     assert wait_until(lambda: emulator.live_processes() == [])
-    assert backend.status(ready) == InstanceState.STOPPED
-    assert backend.list_instances(None) == []
+    [seen] = backend.observe([handle])
+    assert seen.state == InstanceState.STOPPED
+    assert backend.find(None) == []
 
 
 def test_doctor_passes_against_the_emulator_and_names_fixes(
@@ -303,10 +342,11 @@ def test_doctor_passes_against_the_emulator_and_names_fixes(
     assert not quota["quota"].ok and "minions gc" in quota["quota"].fix
 
 
-def test_price_sheets_are_dated_and_overridable() -> None:
+def test_price_sheets_are_dated_and_the_core_overrides_them(
+        emulator: ArmEmulator, tmp_path: Path) -> None:
     from minions_azure.prices import ACA_GPU_SECOND, ACI_LINUX_EAST_US, aca_gpu_sheet, price_sheet
 
-    assert price_sheet(AzureOptions()) is ACI_LINUX_EAST_US
+    assert price_sheet() is ACI_LINUX_EAST_US
     one_hour = ACI_LINUX_EAST_US.cost(Resources(1.0, 1.5), 3600)
     assert one_hour == pytest.approx(0.0405 + 1.5 * 0.00445)
     gpu = aca_gpu_sheet(AzureOptions(learner_kind="containerapps", gpu_type="T4",
@@ -315,6 +355,15 @@ def test_price_sheets_are_dated_and_overridable() -> None:
     # 4 vCPU, 16 GiB and a T4 for an hour at Container Apps rates
     assert gpu.cost(Resources(4.0, 16 * 2**30 / 1e9, 1), 3600) == pytest.approx(
         (4 * 0.000024 + 16 * 0.000003 + 0.000290) * 3600)
-    mine = price_sheet(AzureOptions(vcpu_second=1e-5))
-    assert mine.vcpu_second == 1e-5 and mine.gb_second == ACI_LINUX_EAST_US.gb_second
-    assert mine.as_of == "config" and "[backend.azure]" in mine.name
+    # [backend.azure.prices] is the core's: it overrides the sheet of each role
+    section = {**emulator.options(learner_kind="containerapps",
+                                  containerapps_environment_id="/e", learner_address="h:1"),
+               "prices": {"vcpu_hour": 0.036, "learner": {"gpu_hour": 3.6}}}
+    opened = open_backend("azure", section, tmp_path / "runs")
+    assert isinstance(opened.backend, AzureBackend)
+    actor, learner = opened.price_sheet("actor"), opened.price_sheet("learner")
+    assert actor.vcpu_second == pytest.approx(1e-5)
+    assert actor.gb_second == ACI_LINUX_EAST_US.gb_second and actor.as_of == "config"
+    assert learner.gpu_second == pytest.approx(1e-3) and learner.vcpu_second == pytest.approx(1e-5)
+    assert "Container Apps" in learner.name
+    opened.backend.close()

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,17 +24,22 @@ CLI = [sys.executable, "-m", "minions.cli"]
 ONE_THREAD = ["--learner-vcpus", "1"]
 
 
-def write_config(emulator: ArmEmulator, path: Path) -> Path:
+LEARNER_VCPU_HOUR = 0.081
+"""The e2e run's learner price, from `[backend.azure.prices.learner]` (twice ACI's)."""
+
+
+def write_config(emulator: ArmEmulator, path: Path, tables: str = "") -> Path:
+    """The run's config file: `[backend.azure]` pointed at the emulator, then `tables`."""
     lines = ["[backend.azure]"]
     for key, value in emulator.options(doctor_probe=False).items():
         lines.append(f"{key} = {json.dumps(value)}")
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines) + "\n" + tables)
     return path
 
 
-def deploy(emulator: ArmEmulator, tmp_path: Path, *args: str,
+def deploy(emulator: ArmEmulator, tmp_path: Path, *args: str, tables: str = "",
            timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    config = write_config(emulator, tmp_path / "azure.toml")
+    config = write_config(emulator, tmp_path / "azure.toml", tables)
     return subprocess.run([*CLI, "deploy", "--backend", "azure", "--no-progress", "--config",
                            str(config), "--runs-root", str(tmp_path / "runs"), *ONE_THREAD,
                            *args],
@@ -63,20 +69,26 @@ def secure_tokens(emulator: ArmEmulator) -> set[str]:
 @pytest.mark.slow
 def test_cartpole_trains_to_the_target_on_aci(emulator: ArmEmulator, tmp_path: Path) -> None:
     result = deploy(emulator, tmp_path, "--env", "CartPole-v1", "--run-name", "aci-e2e",
-                    "--budget", "0.5")
+                    "--budget", "0.5", tables="[backend.azure.prices.learner]\n"
+                                              f"vcpu_hour = {LEARNER_VCPU_HOUR}\n")
     run_dir = tmp_path / "runs" / "aci-e2e"
     assert result.returncode == 0, result.stderr[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["target_reached"] and summary["stop_reason"] == "target reached"
     assert metrics(run_dir)[-1]["reward_mean"] >= 475.0
-    # the bill: every life priced by the ACI sheet, and the lives add up to the total
-    assert summary["price_sheet"] == ACI_LINUX_EAST_US.name
+    # the bill: actors priced by the ACI sheet, the learner by the core's override of it in
+    # [backend.azure.prices.learner], and the lives add up to the total
+    assert summary["price_sheet"] == (f"actors: {ACI_LINUX_EAST_US.name}; learners: "
+                                      f"{ACI_LINUX_EAST_US.name}, prices from "
+                                      "[backend.azure.prices.learner]")
     assert "Azure Container Instances" in result.stdout
+    learner_sheet = replace(ACI_LINUX_EAST_US, vcpu_second=LEARNER_VCPU_HOUR / 3600)
     records = read_ledger(run_dir / "ledger.jsonl")
     assert {r["role"] for r in records} == {"actor", "learner"}
     for r in records:
         resources = Resources(**r["resources"])
-        assert r["cost"] == pytest.approx(ACI_LINUX_EAST_US.cost(resources, r["billed_seconds"]))
+        sheet = learner_sheet if r["role"] == "learner" else ACI_LINUX_EAST_US
+        assert r["cost"] == pytest.approx(sheet.cost(resources, r["billed_seconds"]))
     assert summary["cost"] == pytest.approx(sum(r["cost"] for r in records), rel=1e-9)
     assert 0 < summary["cost"] <= 0.5
     # every group the run created was deleted, and its runtime is gone

@@ -1,22 +1,19 @@
 """The local backend: each instance is a runtime subprocess on 127.0.0.1.
 
-An instance runs in its own process group (so a Ctrl-C in the driver's
-terminal does not reach it, and terminate reaches all of it), picks a free
-port itself and writes it to a pipe its driver passed (MINIONS_PORT_FD), never
-to a file someone else could write first. It is recorded under
+An instance is spawned by `minions.localproc` (its own process group, its
+secrets on stdin, its port back over a pipe). It is recorded under
 `<runs_root>/<run_id>/instances/<instance_id>.json` (0600, in the 0700 run
-folder) with its pid, and its port once known, so `minions gc` and a resumed
-driver find it after the driver crashed; a recorded port is used only when
-it is the process's own listening socket (`procnet.listens_on`).
+folder) as its Handle, with its port once known, so `minions gc` and a
+resumed driver find it after the driver crashed; a recorded port is used
+only when it is the process's own listening socket (`localproc.listens_on`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
-import os
-import select
 import signal
 import subprocess
 import sys
@@ -24,7 +21,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,23 +30,26 @@ from minions.backend import (
     Backend,
     BackendContext,
     Check,
-    Instance,
+    Handle,
     InstanceState,
     LaunchSpec,
+    Observation,
     PriceSheet,
-    Resources,
 )
-from minions.client import wait_serving
 from minions.errors import LaunchError, RunDirectoryError
-from minions_local.config import LocalOptions
-from minions_local.procnet import listens_on
+from minions.localproc import (
+    SPAWN_GRACE_S,
+    PortPipe,
+    find_pid,
+    interrupts_deferred,
+    listens_on,
+    process_matches,
+    signal_group,
+    spawn,
+)
+from minions_local.config import ACI_LINUX_EAST_US, LocalOptions
 
 log = logging.getLogger("minions.local")
-
-RUNTIME_ARGV = ("-P", "-m", "minions.runtime", "--instance-id")
-"""`-P`: the working directory is not put on sys.path, so no module planted there
-is imported; the env modules the run names come through MINIONS_ENV_PATH."""
-
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     rundir.write_private(path, json.dumps(data))
@@ -63,73 +63,19 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _find_pid(instance_id: str, requested_at: float) -> int | None:
-    """The live runtime process of `instance_id`, found by its command line.
-
-    A process forked in the last EXEC_GRACE_S may still carry its parent's
-    command line (fork done, exec not yet): for such a young record, look
-    again until the grace has passed.
-    """
-    while True:
-        for proc in Path("/proc").iterdir():
-            if proc.name.isdigit() and _process_matches(int(proc.name), instance_id):
-                return int(proc.name)
-        if time.time() - requested_at > EXEC_GRACE_S:
-            return None
-        time.sleep(0.05)
-
-
-def _process_matches(pid: int, instance_id: str) -> bool:
-    """True when `pid` is a live (not zombie) runtime process of `instance_id`."""
-    try:
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    state = stat.rpartition(")")[2].split()[0]
-    return state != "Z" and instance_id.encode() in cmdline
-
-
-EXEC_GRACE_S = 2.0
-"""How long after its record a spawned process may still be between fork and exec."""
-SPAWN_GRACE_S = 30.0
-"""A record without a pid and without a process is dropped after this long."""
-
-
-@contextlib.contextmanager
-def _interrupts_deferred() -> Iterator[None]:
-    """Hold SIGINT and SIGTERM back until the block is done (main thread only: signal
-    handlers run there). Between its fork and the write of its secrets a child would
-    otherwise be left without them, alive or dead, with a record that names no pid."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[tuple[int, Any]] = []
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    for sig in previous:
-        signal.signal(sig, lambda signum, frame: caught.append((signum, frame)))
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        for signum, frame in caught[:1]:
-            handler = previous[signal.Signals(signum)]
-            if callable(handler):
-                handler(signum, frame)  # the default SIGINT handler raises KeyboardInterrupt
-
-
 class LocalBackend(Backend):
     name = "local"
+    observe_interval_s = 0.01  # observing is reading our own pipes and /proc
 
     def __init__(self, context: BackendContext) -> None:
         super().__init__(context)
         self.options = LocalOptions.from_mapping(context.options)
         self._children: dict[str, subprocess.Popen[bytes]] = {}
-        self._port_pipes: dict[str, int] = {}
-        """Read ends of the pipes our children write their port to, until it is read."""
+        self._port_pipes: dict[str, PortPipe] = {}
+        """Our children's port pipes, until each has given its port."""
+        self._ports: dict[str, int] = {}
+        """Ports learned from the pipes (and recorded)."""
         self._pipes_lock = threading.Lock()
-        self._faulty_launched = 0
 
     # ------------------------------------------------------------------ paths
     def _run_dir(self, run_id: str) -> Path:
@@ -143,232 +89,148 @@ class LocalBackend(Backend):
 
     # ------------------------------------------------------------------ verbs
     def price_sheet(self) -> PriceSheet:
-        return self.options.price_sheet()
+        return ACI_LINUX_EAST_US
 
-    def launch(self, specs: Sequence[LaunchSpec]) -> list[Instance]:
-        started: list[Instance] = []
+    def place(self, specs: Sequence[LaunchSpec]) -> list[Handle]:
+        started: list[Handle] = []
         try:
             for spec in specs:
                 started.append(self._start(spec))
         except OSError as exc:
-            self.terminate(started)
+            self.stop(started)
             raise LaunchError(f"could not start a local runtime process: {exc}") from exc
         return started
 
-    def _start(self, spec: LaunchSpec) -> Instance:
+    def _start(self, spec: LaunchSpec) -> Handle:
         instance_id = f"{spec.role}-{uuid.uuid4().hex[:10]}"
         record = self._record_path(spec.run_id, instance_id)
         log_path = self._log_path(spec.run_id, instance_id)
         rundir.open_run_dir(self._run_dir(spec.run_id))
         rundir.private_dir(record.parent)
         rundir.private_dir(log_path.parent)
-        env = {k: v for k, v in os.environ.items() if not k.startswith("MINIONS_")}
-        env.update(spec.environment)
-        env["MINIONS_SECRETS_FD"] = "0"  # on stdin: never in the environment block
-        env.update({
-            "MINIONS_RUN_ID": spec.run_id, "MINIONS_INSTANCE_ID": instance_id,
-            "MINIONS_ROLE": spec.role, "MINIONS_HOST": self.options.host, "MINIONS_PORT": "0",
-            "MINIONS_THREADS": str(max(1, int(spec.resources.vcpus))),
-        })
-        if self._gets_faults(spec.role):
-            env["MINIONS_FAULTS"] = json.dumps(self.options.faults)
-        requested_at = time.time()
-        data: dict[str, Any] = {
-            "instance_id": instance_id, "run_id": spec.run_id, "role": spec.role,
-            "pid": None, "requested_at": requested_at, "expires_at": spec.expires_at,
-            "resources": {"vcpus": spec.resources.vcpus, "memory_gb": spec.resources.memory_gb,
-                          "gpus": spec.resources.gpus},
-        }
+        handle = Handle(instance_id, spec.run_id, spec.role, spec.resources, time.time(),
+                        spec.expires_at)
         # recorded before the process exists: a driver killed between the two writes
-        # leaves a record that list_instances resolves by the process's command line
-        _write_json(record, data)
-        with _interrupts_deferred():  # a Ctrl-C lands after the child has its secrets
-            return self._spawn(spec, instance_id, env, record, log_path, data, requested_at)
+        # leaves a record that find() resolves by the process's command line
+        _write_json(record, handle.to_record())
+        with interrupts_deferred():  # a Ctrl-C lands after the child has its secrets
+            return self._spawn(spec, handle, record, log_path)
 
-    def _spawn(self, spec: LaunchSpec, instance_id: str, env: dict[str, str], record: Path,
-               log_path: Path, data: dict[str, Any], requested_at: float) -> Instance:
-        port_read, port_write = os.pipe()
-        env["MINIONS_PORT_FD"] = str(port_write)
+    def _spawn(self, spec: LaunchSpec, handle: Handle, record: Path, log_path: Path) -> Handle:
         try:
             with rundir.open_private(log_path, "ab") as out:
-                proc = subprocess.Popen(
-                    [self.options.python, *RUNTIME_ARGV, instance_id],
-                    env=env, stdin=subprocess.PIPE, stdout=out, stderr=subprocess.STDOUT,
-                    start_new_session=True, close_fds=True, pass_fds=(port_write,),
-                )
-            assert proc.stdin is not None
-            with proc.stdin:  # a few KiB: the pipe's buffer holds them, nothing blocks
-                proc.stdin.write(json.dumps(dict(spec.secrets)).encode())
+                spawned = spawn(self.options.python, handle.instance_id, spec.environment,
+                                spec.secrets, out, self.options.host)
         except OSError:
-            os.close(port_read)
             record.unlink(missing_ok=True)
             raise
-        finally:
-            os.close(port_write)  # the child holds it now: its exit is the pipe's EOF
-        self._children[instance_id] = proc
+        handle = dataclasses.replace(handle, private={"pid": spawned.proc.pid})
         with self._pipes_lock:
-            self._port_pipes[instance_id] = port_read
-        _write_json(record, {**data, "pid": proc.pid})
-        return Instance(instance_id, spec.run_id, spec.role, spec.resources,
-                        InstanceState.PENDING, requested_at, details={"pid": proc.pid})
+            self._children[handle.instance_id] = spawned.proc
+            self._port_pipes[handle.instance_id] = spawned.port_pipe
+        _write_json(record, handle.to_record())
+        return handle
 
-    def _gets_faults(self, role: str) -> bool:
-        faults = self.options.faults
-        if not faults or role not in faults.get("roles", [role]):
-            return False
-        if self.options.fault_instances == 0:
-            return True
-        self._faulty_launched += 1
-        return self._faulty_launched <= self.options.fault_instances
-
-    def _death(self, instance: Instance) -> str | None:
+    def _death(self, handle: Handle) -> str | None:
         """Why the instance's process is gone, with the tail of its log; None if alive."""
-        proc = self._children.get(instance.instance_id)
-        pid = int(instance.details["pid"])
+        proc = self._children.get(handle.instance_id)
+        pid = int(handle.private["pid"])
         code = proc.poll() if proc is not None else None
-        if code is None and (proc is not None or _process_matches(pid, instance.instance_id)):
+        if code is None and (proc is not None or process_matches(pid, handle.instance_id)):
             return None
         try:
-            tail = self._log_path(instance.run_id, instance.instance_id).read_text()[-1500:]
+            tail = self._log_path(handle.run_id, handle.instance_id).read_text()[-1500:]
         except OSError:
             tail = ""
-        return (f"local runtime {instance.instance_id} (pid {pid}) exited"
+        return (f"local runtime {handle.instance_id} (pid {pid}) exited"
                 f"{f' with code {code}' if code is not None else ''}; its log ends:\n{tail}")
 
-    def wait_ready(self, instance: Instance, timeout_s: float) -> Instance:
-        deadline = time.monotonic() + timeout_s
-        with self._pipes_lock:  # this thread owns the pipe now: terminate leaves it alone
-            pipe = self._port_pipes.pop(instance.instance_id, None)
-        if pipe is None:  # started by an earlier driver (--resume): only its record has the port
-            address = self._wait_recorded_address(instance, deadline, timeout_s)
-        else:
-            try:
-                port = self._read_port(pipe, instance, deadline, timeout_s)
-            finally:
-                os.close(pipe)
-            address = f"{self.options.host}:{port}"
-            record = self._record_path(instance.run_id, instance.instance_id)
-            data = _read_json(record)
-            if data is not None:  # gone when it was terminated meanwhile
-                _write_json(record, {**data, "port": port})
-        token = self.context.token or ""
-        wait_serving(address, token, max(0.1, deadline - time.monotonic()),
-                     alive=lambda: self._death(instance), tls_cert=self.context.tls_cert)
-        instance.address = address
-        instance.state = InstanceState.RUNNING
-        return instance
+    def observe(self, handles: Sequence[Handle]) -> list[Observation]:
+        return [self._observe(h) for h in handles]
 
-    def _read_port(self, pipe: int, instance: Instance, deadline: float,
-                   timeout_s: float) -> int:
-        """The port the child writes to its pipe right after binding."""
-        received = b""
-        while not received.endswith(b"\n"):
-            ready, _, _ = select.select([pipe], [], [], 0.05)
-            chunk = os.read(pipe, 64) if ready else None
-            if chunk == b"":  # EOF: the child exited (or closed the pipe) before binding
-                raise LaunchError(self._death_after_eof(instance))
-            if chunk:
-                received += chunk
-                continue
-            death = self._death(instance)
-            if death:
-                raise LaunchError(death)
-            if time.monotonic() > deadline:
-                raise LaunchError(f"local runtime {instance.instance_id} did not bind a port "
-                                  f"in {timeout_s:g} s")
+    def _observe(self, handle: Handle) -> Observation:
+        death = self._death(handle)
+        if death:
+            return Observation(InstanceState.STOPPED, reason=death)
         try:
-            port = int(received)
-        except ValueError:
-            port = 0
-        if not 0 < port < 65536:
-            raise LaunchError(f"local runtime {instance.instance_id} wrote {received!r} to its "
-                              "port pipe, not a port")
-        return port
+            port = self._port(handle)
+        except LaunchError as exc:  # an exit closes the pipe: say why it exited, if it did
+            limit = time.monotonic() + 2.0
+            while not death and time.monotonic() < limit:
+                time.sleep(0.02)
+                death = self._death(handle)
+            return Observation(InstanceState.STOPPED if death else InstanceState.FAILED,
+                               reason=death or str(exc))
+        if port is None:
+            return Observation(InstanceState.PENDING)
+        return Observation(InstanceState.RUNNING, f"{self.options.host}:{port}")
 
-    def _death_after_eof(self, instance: Instance) -> str:
-        limit = time.monotonic() + 5.0
-        while time.monotonic() < limit:
-            death = self._death(instance)
-            if death:
-                return death
-            time.sleep(0.02)
-        return (f"local runtime {instance.instance_id} closed its port pipe without writing a "
-                "port; see its log in the run folder's logs/")
+    def _port(self, handle: Handle) -> int | None:
+        """The port the runtime bound: from its pipe (ours), or from its record (one an
+        earlier driver started) once that is the process's own listening socket."""
+        iid = handle.instance_id
+        with self._pipes_lock:
+            if iid in self._ports:
+                return self._ports[iid]
+            pipe = self._port_pipes.get(iid)
+            if pipe is not None:
+                port = pipe.read_port(iid)
+                if port is None:
+                    return None
+                self._ports[iid] = port
+                del self._port_pipes[iid]
+                pipe.close()
+        if pipe is not None:
+            record = self._record_path(handle.run_id, iid)
+            data = _read_json(record)
+            if data is not None:  # gone when it was stopped meanwhile
+                _write_json(record, {**data, "port": port})
+            return port
+        data = _read_json(self._record_path(handle.run_id, iid)) or {}
+        if data.get("port") is None:
+            return None
+        return self._recorded_port(handle, data["port"])
 
-    def _wait_recorded_address(self, instance: Instance, deadline: float,
-                               timeout_s: float) -> str:
-        record = self._record_path(instance.run_id, instance.instance_id)
-        while True:
-            data = _read_json(record) or {}
-            if data.get("port") is not None:
-                return self._recorded_address(instance, data["port"])
-            death = self._death(instance)
-            if death:
-                raise LaunchError(death)
-            if time.monotonic() > deadline:
-                raise LaunchError(f"local runtime {instance.instance_id} (started by another "
-                                  f"driver) has no recorded port after {timeout_s:g} s")
-            time.sleep(0.05)
-
-    def _recorded_address(self, instance: Instance, port: object) -> str:
-        """host:port from a record, once the port is the process's own listening socket."""
-        pid = int(instance.details["pid"])
+    def _recorded_port(self, handle: Handle, port: object) -> int:
+        """A port from a record, once it is the process's own listening socket."""
+        pid = int(handle.private["pid"])
         if not isinstance(port, int) or not listens_on(pid, port):
             raise LaunchError(
-                f"the record of local runtime {instance.instance_id} says port {port!r}, but its "
+                f"the record of local runtime {handle.instance_id} says port {port!r}, but its "
                 f"process {pid} does not listen there: the record was changed by someone else. "
-                f"Check who can write {self._run_dir(instance.run_id)}, then remove the "
+                f"Check who can write {self._run_dir(handle.run_id)}, then remove the "
                 "instance (`minions gc`)")
-        return f"{self.options.host}:{port}"
+        return port
 
-    def status(self, instance: Instance) -> InstanceState:
-        if self._death(instance):
-            return InstanceState.STOPPED
-        if instance.address is not None:
-            return InstanceState.RUNNING
-        data = _read_json(self._record_path(instance.run_id, instance.instance_id)) or {}
-        return InstanceState.RUNNING if data.get("port") is not None else InstanceState.PENDING
-
-    def terminate(self, instances: Sequence[Instance]) -> None:
-        live = [i for i in instances if self._signal(i, signal.SIGTERM)]
+    def stop(self, handles: Sequence[Handle]) -> None:
+        live = [h for h in handles if self._signal(h, signal.SIGTERM)]
         deadline = time.monotonic() + self.options.terminate_grace_s
         while live and time.monotonic() < deadline:
-            live = [i for i in live if not self._death(i)]
+            live = [h for h in live if not self._death(h)]
             if live:
                 time.sleep(0.02)
-        for instance in live:
-            self._signal(instance, signal.SIGKILL)
-        for instance in instances:
-            proc = self._children.pop(instance.instance_id, None)
+        for handle in live:
+            self._signal(handle, signal.SIGKILL)
+        for handle in handles:
+            with self._pipes_lock:
+                proc = self._children.pop(handle.instance_id, None)
+                pipe = self._port_pipes.pop(handle.instance_id, None)
+                self._ports.pop(handle.instance_id, None)
             if proc is not None:
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(timeout=5.0)
-            self._close_pipe(instance.instance_id)
-            self._record_path(instance.run_id, instance.instance_id).unlink(missing_ok=True)
-            instance.state = InstanceState.STOPPED
-
-    def _close_pipe(self, instance_id: str) -> None:
-        """Close the port pipe of an instance no wait_ready is reading."""
-        with self._pipes_lock:
-            pipe = self._port_pipes.pop(instance_id, None)
-        if pipe is not None:
-            os.close(pipe)
+            if pipe is not None:
+                pipe.close()
+            self._record_path(handle.run_id, handle.instance_id).unlink(missing_ok=True)
 
     def close(self) -> None:
         with self._pipes_lock:
             pipes, self._port_pipes = list(self._port_pipes.values()), {}
         for pipe in pipes:
-            os.close(pipe)
+            pipe.close()
 
-    def _signal(self, instance: Instance, sig: signal.Signals) -> bool:
-        if self._death(instance):
-            return False
-        pid = int(instance.details["pid"])
-        try:
-            os.killpg(pid, sig)  # the runtime leads its own process group
-        except ProcessLookupError:
-            return False
-        return True
+    def _signal(self, handle: Handle, sig: signal.Signals) -> bool:
+        return not self._death(handle) and signal_group(int(handle.private["pid"]), sig)
 
     def doctor(self) -> list[Check]:
         checks = [Check("price sheet", True, self.price_sheet().name)]
@@ -388,10 +250,12 @@ class LocalBackend(Backend):
         else:
             last = (probe.stderr.strip().splitlines() or ["no output"])[-1]
             checks.append(Check("function runtime", False, last,
-                                "reinstall: pip install -e . -e backends/local"))
+                                f"reinstall it into {sys.executable}: pip install "
+                                "--force-reinstall minions minions-local (or `pip install -e . "
+                                "-e backends/local` from a source checkout)"))
         return checks
 
-    def list_instances(self, run_id: str | None = None) -> list[Instance]:
+    def find(self, run_id: str | None = None) -> list[Handle]:
         root = self.context.runs_root
         pattern = f"{run_id}/instances/*.json" if run_id else "*/instances/*.json"
         found = []
@@ -400,34 +264,21 @@ class LocalBackend(Backend):
             if not trusted.setdefault(record.parent, self._trusted(record.parent)):
                 continue
             data = _read_json(record)
-            if data is None:
+            try:
+                handle = Handle.from_record(data or {})
+            except (KeyError, TypeError, ValueError):
                 continue
-            if data.get("pid") is None:  # its driver died (or was interrupted) starting it
-                pid = _find_pid(str(data["instance_id"]), float(data["requested_at"]))
+            if handle.private.get("pid") is None:  # its driver died (or was interrupted)
+                pid = find_pid(handle.instance_id, handle.requested_at)
                 if pid is None:
-                    if time.time() - float(data["requested_at"]) > SPAWN_GRACE_S:
+                    if time.time() - handle.requested_at > SPAWN_GRACE_S:
                         record.unlink(missing_ok=True)  # it never started
                     continue
-                data["pid"] = pid
-            res = data.get("resources", {})
-            instance = Instance(
-                instance_id=str(data["instance_id"]), run_id=str(data["run_id"]),
-                role=str(data["role"]),
-                resources=Resources(float(res.get("vcpus", 1)), float(res.get("memory_gb", 1)),
-                                    int(res.get("gpus", 0))),
-                state=InstanceState.PENDING, requested_at=float(data["requested_at"]),
-                details={"pid": int(data["pid"]), "expires_at": data.get("expires_at")},
-            )
-            if self._death(instance):
+                handle = dataclasses.replace(handle, private={"pid": pid})
+            if self._death(handle):
                 record.unlink(missing_ok=True)  # a stale record of a process long gone
                 continue
-            instance.state = self.status(instance)
-            if data.get("port") is not None:
-                try:
-                    instance.address = self._recorded_address(instance, data["port"])
-                except LaunchError as exc:
-                    log.warning("%s", exc)  # listed without an address: gc still stops it
-            found.append(instance)
+            found.append(handle)
         return found
 
     @staticmethod

@@ -7,15 +7,14 @@ from pathlib import Path
 import pytest
 
 from minions.backend import BackendContext, LaunchSpec
-from minions.testing.backend_contract import BackendContract, contract_spec, contract_token
+from minions.testing.backend_contract import BackendContract, contract_spec
 from minions_local import LocalBackend
 
 
 class TestLocalBackendContract(BackendContract):
     @pytest.fixture
     def backend(self, tmp_path: Path) -> LocalBackend:
-        return LocalBackend(BackendContext(runs_root=tmp_path / "runs", run_id="contract",
-                                           token=contract_token()))
+        return LocalBackend(BackendContext(runs_root=tmp_path / "runs", run_id="contract"))
 
     @pytest.fixture
     def broken_spec(self, backend: LocalBackend) -> LaunchSpec:
