@@ -2,8 +2,8 @@
 
 What the outside security review did to stall runs: open a call, send its
 headers and never a request body. The flood keeps `calls_per_instance` such
-calls open on every instance it is shown, opening a new one whenever one
-ends, until it is stopped or its `limit_s` passes. It is for tests and
+calls open on every instance it is shown, opening a new one `reopen_s` after
+one ends, until it is stopped or its `limit_s` passes. It is for tests and
 benches on this machine: it only targets the addresses `targets()` returns
 (loopback instances of our own runs), and stops by itself.
 """
@@ -43,12 +43,21 @@ class BodilessFlood:
     targets: Callable[[], list[str]]
     calls_per_instance: int = 16
     limit_s: float = 300.0
+    reopen_s: float = 0.25
+    """A held call that ends (the runtime refuses it) is opened again this much later:
+    the flood holds its calls open, it does not hammer. (Opening calls as fast as it
+    can from the run's own two cores would measure the attacker's CPU, not the run's
+    resistance; a rate of refused calls is a network control's to limit.)"""
     opened: int = 0
     """Calls opened in all (each a new HTTP/2 stream with headers and no body)."""
     ended: dict[str, int] = field(default_factory=dict)
     """How the opened calls ended, by status code name."""
     _stop: threading.Event = field(default_factory=threading.Event)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _open: set[threading.Event] = field(default_factory=set)
+    """One event per call held open: set when the call ends, which ends its request
+    stream (and the gRPC thread that reads it; a stream that outlived its call would
+    hold that thread until the flood stops, thousands of them)."""
     _threads: list[threading.Thread] = field(default_factory=list)
 
     def __enter__(self) -> BodilessFlood:
@@ -59,8 +68,12 @@ class BodilessFlood:
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
+        with self._lock:
+            for ended in self._open:
+                ended.set()
+        deadline = time.monotonic() + 10.0
         for thread in self._threads:
-            thread.join(timeout=10.0)
+            thread.join(timeout=max(0.0, deadline - time.monotonic()))
 
     def _watch(self) -> None:
         """Start a holder per new instance as the run launches them."""
@@ -78,9 +91,10 @@ class BodilessFlood:
                     holder.start()
                     self._threads.append(holder)
 
-    def _never(self) -> Iterator[bytes]:
-        """A request stream that sends nothing until the flood stops."""
-        self._stop.wait()
+    @staticmethod
+    def _nothing_until(ended: threading.Event) -> Iterator[bytes]:
+        """A request stream that sends nothing, not even its end, until `ended` is set."""
+        ended.wait()
         return
         yield b""  # a generator that yields nothing
 
@@ -90,17 +104,24 @@ class BodilessFlood:
             call = channel.stream_stream(method, request_serializer=bytes,
                                          response_deserializer=bytes)
             while not self._stop.is_set() and time.monotonic() < deadline:
+                ended = threading.Event()
                 with self._lock:
                     self.opened += 1
-                responses = call(self._never(), timeout=max(0.1, deadline - time.monotonic()))
+                    self._open.add(ended)
                 try:
+                    responses = call(self._nothing_until(ended),
+                                     timeout=max(0.1, deadline - time.monotonic()))
                     for _ in responses:
                         pass
                     code = "OK"
                 except grpc.RpcError as exc:
                     code = exc.code().name
+                finally:
+                    ended.set()
+                    with self._lock:
+                        self._open.discard(ended)
                 with self._lock:
                     self.ended[code] = self.ended.get(code, 0) + 1
                 if code == "UNAVAILABLE":  # the instance is gone: stop holding it
                     return
-                self._stop.wait(0.01)
+                self._stop.wait(self.reopen_s)
