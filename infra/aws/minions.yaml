@@ -32,6 +32,28 @@ Parameters:
     Default: 14
     AllowedValues: [1, 3, 5, 7, 14, 30, 60, 90, 120, 150, 180, 365]
     Description: Days the functions' logs are kept.
+  PrivateSubnets:
+    Type: String
+    Default: none
+    AllowedValues: [none, nat, endpoints]
+    Description: >-
+      Two private subnets too, for backend.aws.assign_public_ip = false (a driver inside
+      the VPC): "nat" gives them a NAT gateway (in subnet A), "endpoints" VPC endpoints
+      for ECR (api, dkr), S3 (gateway, image layers), CloudWatch Logs and Secrets
+      Manager, so tasks pull their image with no public IP. A task with no public IP in
+      the public subnets cannot pull it (no route out).
+  RepositoryName:
+    Type: String
+    Default: minions
+    AllowedPattern: ^[a-z0-9]+((\.|_|__|-+)[a-z0-9]+)*(/[a-z0-9]+((\.|_|__|-+)[a-z0-9]+)*)*$
+    MinLength: 2
+    MaxLength: 256
+    ConstraintDescription: >-
+      lowercase letters, digits and . _ - / (ECR's repositoryName pattern, botocore
+      data/ecr/2015-09-21/service-2.json shape RepositoryName)
+    Description: >-
+      The ECR repository of the function image. ECR names are lowercase; the stack
+      name may have capitals, so it is not used.
   GpuLearner:
     Type: String
     Default: "false"
@@ -56,6 +78,9 @@ Parameters:
 
 Conditions:
   WithGpu: !Equals [!Ref GpuLearner, "true"]
+  WithPrivate: !Not [!Equals [!Ref PrivateSubnets, none]]
+  WithNat: !Equals [!Ref PrivateSubnets, nat]
+  WithEndpoints: !Equals [!Ref PrivateSubnets, endpoints]
 
 Resources:
   # ------------------------------------------------------------------ network
@@ -159,6 +184,142 @@ Resources:
       SubnetId: !Ref SubnetB
       RouteTableId: !Ref PublicRoutes
 
+  # ------------------------------------------------------------------ private subnets (optional)
+  # For assign_public_ip = false: a task without a public IP reaches ECR, S3 and CloudWatch
+  # Logs through a NAT gateway or through VPC endpoints
+  # (https://docs.aws.amazon.com/AmazonECR/latest/userguide/vpc-endpoints.html).
+  PrivateSubnetA:
+    Type: AWS::EC2::Subnet
+    Condition: WithPrivate
+    Properties:
+      VpcId: !Ref Vpc
+      CidrBlock: !Select [2, !Cidr [!Ref VpcCidr, 4, 12]]
+      AvailabilityZone: !Select [0, !GetAZs ""]
+      MapPublicIpOnLaunch: false
+      Tags: [{Key: Name, Value: !Sub "${AWS::StackName}-private-a"}]
+
+  PrivateSubnetB:
+    Type: AWS::EC2::Subnet
+    Condition: WithPrivate
+    Properties:
+      VpcId: !Ref Vpc
+      CidrBlock: !Select [3, !Cidr [!Ref VpcCidr, 4, 12]]
+      AvailabilityZone: !Select [1, !GetAZs ""]
+      MapPublicIpOnLaunch: false
+      Tags: [{Key: Name, Value: !Sub "${AWS::StackName}-private-b"}]
+
+  PrivateRoutes:
+    Type: AWS::EC2::RouteTable
+    Condition: WithPrivate
+    Properties:
+      VpcId: !Ref Vpc
+
+  PrivateSubnetARoutes:
+    Type: AWS::EC2::SubnetRouteTableAssociation
+    Condition: WithPrivate
+    Properties:
+      SubnetId: !Ref PrivateSubnetA
+      RouteTableId: !Ref PrivateRoutes
+
+  PrivateSubnetBRoutes:
+    Type: AWS::EC2::SubnetRouteTableAssociation
+    Condition: WithPrivate
+    Properties:
+      SubnetId: !Ref PrivateSubnetB
+      RouteTableId: !Ref PrivateRoutes
+
+  NatAddress:
+    Type: AWS::EC2::EIP
+    Condition: WithNat
+    DependsOn: GatewayAttachment
+    Properties:
+      Domain: vpc
+
+  NatGateway:
+    Type: AWS::EC2::NatGateway
+    Condition: WithNat
+    Properties:
+      AllocationId: !GetAtt NatAddress.AllocationId
+      SubnetId: !Ref SubnetA
+
+  PrivateDefaultRoute:
+    Type: AWS::EC2::Route
+    Condition: WithNat
+    Properties:
+      RouteTableId: !Ref PrivateRoutes
+      DestinationCidrBlock: 0.0.0.0/0
+      NatGatewayId: !Ref NatGateway
+
+  EndpointSecurityGroup:
+    Type: AWS::EC2::SecurityGroup
+    Condition: WithEndpoints
+    Properties:
+      GroupDescription: minions VPC endpoints - HTTPS from the VPC
+      VpcId: !Ref Vpc
+      SecurityGroupIngress:
+        - Description: HTTPS from the tasks (ECR, CloudWatch Logs, Secrets Manager)
+          IpProtocol: tcp
+          FromPort: 443
+          ToPort: 443
+          CidrIp: !Ref VpcCidr
+      SecurityGroupEgress:
+        - Description: Nothing out (endpoints answer, they do not call)
+          IpProtocol: "-1"
+          CidrIp: 127.0.0.1/32
+
+  S3Endpoint:
+    Type: AWS::EC2::VPCEndpoint
+    Condition: WithEndpoints
+    Properties:
+      VpcId: !Ref Vpc
+      ServiceName: !Sub "com.amazonaws.${AWS::Region}.s3"
+      VpcEndpointType: Gateway
+      RouteTableIds: [!Ref PrivateRoutes]
+
+  EcrApiEndpoint:
+    Type: AWS::EC2::VPCEndpoint
+    Condition: WithEndpoints
+    Properties:
+      VpcId: !Ref Vpc
+      ServiceName: !Sub "com.amazonaws.${AWS::Region}.ecr.api"
+      VpcEndpointType: Interface
+      PrivateDnsEnabled: true
+      SubnetIds: [!Ref PrivateSubnetA, !Ref PrivateSubnetB]
+      SecurityGroupIds: [!Ref EndpointSecurityGroup]
+
+  EcrDkrEndpoint:
+    Type: AWS::EC2::VPCEndpoint
+    Condition: WithEndpoints
+    Properties:
+      VpcId: !Ref Vpc
+      ServiceName: !Sub "com.amazonaws.${AWS::Region}.ecr.dkr"
+      VpcEndpointType: Interface
+      PrivateDnsEnabled: true
+      SubnetIds: [!Ref PrivateSubnetA, !Ref PrivateSubnetB]
+      SecurityGroupIds: [!Ref EndpointSecurityGroup]
+
+  LogsEndpoint:
+    Type: AWS::EC2::VPCEndpoint
+    Condition: WithEndpoints
+    Properties:
+      VpcId: !Ref Vpc
+      ServiceName: !Sub "com.amazonaws.${AWS::Region}.logs"
+      VpcEndpointType: Interface
+      PrivateDnsEnabled: true
+      SubnetIds: [!Ref PrivateSubnetA, !Ref PrivateSubnetB]
+      SecurityGroupIds: [!Ref EndpointSecurityGroup]
+
+  SecretsManagerEndpoint:
+    Type: AWS::EC2::VPCEndpoint
+    Condition: WithEndpoints
+    Properties:
+      VpcId: !Ref Vpc
+      ServiceName: !Sub "com.amazonaws.${AWS::Region}.secretsmanager"
+      VpcEndpointType: Interface
+      PrivateDnsEnabled: true
+      SubnetIds: [!Ref PrivateSubnetA, !Ref PrivateSubnetB]
+      SecurityGroupIds: [!Ref EndpointSecurityGroup]
+
   FunctionSecurityGroup:
     Type: AWS::EC2::SecurityGroup
     Properties:
@@ -186,7 +347,7 @@ Resources:
           - id: CKV_AWS_136
             comment: The image holds no secrets (the token and TLS key arrive at run time); AES-256 default encryption applies.
     Properties:
-      RepositoryName: !Sub "${AWS::StackName}"
+      RepositoryName: !Ref RepositoryName
       ImageTagMutability: IMMUTABLE
       ImageScanningConfiguration: {ScanOnPush: true}
       LifecyclePolicy:
@@ -210,7 +371,7 @@ Resources:
   ExecutionRole:
     Type: AWS::IAM::Role
     Properties:
-      Description: ECS pulls the function image and writes its logs with this role.
+      Description: ECS pulls the function image, reads the run's secrets and writes its logs with this role.
       AssumeRolePolicyDocument:
         Version: "2012-10-17"
         Statement:
@@ -234,6 +395,106 @@ Resources:
               - Effect: Allow
                 Action: [logs:CreateLogStream, logs:PutLogEvents]
                 Resource: !GetAtt FunctionLogGroup.Arn
+        # ECS injects each task's token and TLS key from Secrets Manager with this role
+        # ("Required IAM permissions for Amazon ECS secrets",
+        # https://docs.aws.amazon.com/AmazonECS/latest/developerguide/secrets-envvar-secrets-manager.html):
+        # only the secrets the backend makes, minions/<run_id>/*, and only those carrying its
+        # run tag (secretsmanager:ResourceTag/<key>, https://docs.aws.amazon.com/secretsmanager/latest/userguide/reference_iam-permissions.html).
+        # The default aws/secretsmanager key needs no kms:Decrypt here.
+        - PolicyName: read-run-secrets
+          PolicyDocument:
+            Version: "2012-10-17"
+            Statement:
+              - Effect: Allow
+                Action: secretsmanager:GetSecretValue
+                Resource: !Sub "arn:${AWS::Partition}:secretsmanager:${AWS::Region}:${AWS::AccountId}:secret:minions/*"
+                Condition:
+                  "Null": {"secretsmanager:ResourceTag/minions:run": "false"}
+
+  # What the driver (`minions deploy`, `doctor`, `gc`) may do, and nothing more: exactly the
+  # calls of backends/aws/minions_aws (backends/aws/tests/test_aws_fidelity.py checks it),
+  # plus iam:PassRole for the two roles and ecs:TagResource, which RunTask and
+  # RegisterTaskDefinition need to pass roles and tags
+  # (https://docs.aws.amazon.com/AmazonECS/latest/developerguide/supported-iam-actions-tagging.html).
+  # sts:GetCallerIdentity needs no permission (botocore data/sts GetCallerIdentity).
+  # Attach it to the driver's user or role.
+  DriverPolicy:
+    Type: AWS::IAM::ManagedPolicy
+    Metadata:
+      checkov:
+        skip:
+          - id: CKV_AWS_111
+            comment: Only ecs:RegisterTaskDefinition is a write on "*"; it has no resource-level permission.
+    Properties:
+      Description: The calls of the minions AWS backend's driver, on this stack's resources.
+      PolicyDocument:
+        Version: "2012-10-17"
+        Statement:
+          - Sid: ReadOnlyWithoutResourceLevelPermissions
+            Effect: Allow
+            Action:
+              - ec2:DescribeInstances
+              - ec2:DescribeNetworkInterfaces
+              - ec2:DescribeRouteTables
+              - ec2:DescribeSecurityGroups
+              - ec2:DescribeSubnets
+              - ec2:DescribeVpcEndpoints
+              - ecs:DescribeTaskDefinition
+              - logs:DescribeLogGroups
+              - secretsmanager:ListSecrets
+              - servicequotas:GetAWSDefaultServiceQuota
+              - servicequotas:GetServiceQuota
+            Resource: "*"
+          - Sid: TaskDefinitions
+            Effect: Allow
+            Action: ecs:RegisterTaskDefinition
+            Resource: "*"
+          - Sid: RunOnThisCluster
+            Effect: Allow
+            Action: ecs:RunTask
+            Resource: !Sub "arn:${AWS::Partition}:ecs:${AWS::Region}:${AWS::AccountId}:task-definition/minions-*"
+            Condition:
+              ArnEquals: {"ecs:cluster": !GetAtt Cluster.Arn}
+          - Sid: TasksOfThisCluster
+            Effect: Allow
+            Action: [ecs:DescribeTasks, ecs:StopTask]
+            Resource: !Sub "arn:${AWS::Partition}:ecs:${AWS::Region}:${AWS::AccountId}:task/${Cluster}/*"
+          - Sid: ListAndInstancesOfThisCluster
+            Effect: Allow
+            Action: [ecs:ListTasks, ecs:DescribeContainerInstances]
+            Resource: !Sub "arn:${AWS::Partition}:ecs:${AWS::Region}:${AWS::AccountId}:container-instance/${Cluster}/*"
+          - Sid: TheCluster
+            Effect: Allow
+            Action: ecs:DescribeClusters
+            Resource: !GetAtt Cluster.Arn
+          - Sid: TagOnCreate
+            Effect: Allow
+            Action: ecs:TagResource
+            Resource:
+              - !Sub "arn:${AWS::Partition}:ecs:${AWS::Region}:${AWS::AccountId}:task/${Cluster}/*"
+              - !Sub "arn:${AWS::Partition}:ecs:${AWS::Region}:${AWS::AccountId}:task-definition/minions-*"
+            Condition:
+              StringEquals: {"ecs:CreateAction": [RunTask, RegisterTaskDefinition]}
+          - Sid: TheTwoRoles
+            Effect: Allow
+            Action: [iam:GetRole, iam:PassRole]
+            Resource: [!GetAtt ExecutionRole.Arn, !GetAtt TaskRole.Arn]
+          - Sid: FunctionLogs
+            Effect: Allow
+            Action: logs:GetLogEvents
+            Resource: !GetAtt FunctionLogGroup.Arn
+          - Sid: FunctionImage
+            Effect: Allow
+            Action: ecr:DescribeImages
+            Resource: !GetAtt Repository.Arn
+          - Sid: RunSecrets
+            Effect: Allow
+            Action:
+              - secretsmanager:CreateSecret
+              - secretsmanager:DeleteSecret
+              - secretsmanager:PutSecretValue
+              - secretsmanager:TagResource
+            Resource: !Sub "arn:${AWS::Partition}:secretsmanager:${AWS::Region}:${AWS::AccountId}:secret:minions/*"
 
   TaskRole:
     Type: AWS::IAM::Role
@@ -354,8 +615,12 @@ Outputs:
     Description: backend.aws.cluster
     Value: !Ref Cluster
   Subnets:
-    Description: backend.aws.subnets (comma-separated)
+    Description: backend.aws.subnets (comma-separated), with assign_public_ip = true
     Value: !Join [",", [!Ref SubnetA, !Ref SubnetB]]
+  PrivateSubnets:
+    Condition: WithPrivate
+    Description: backend.aws.subnets (comma-separated), with assign_public_ip = false
+    Value: !Join [",", [!Ref PrivateSubnetA, !Ref PrivateSubnetB]]
   SecurityGroup:
     Description: backend.aws.security_group
     Value: !Ref FunctionSecurityGroup
@@ -371,6 +636,9 @@ Outputs:
   RepositoryUri:
     Description: Push the function image here; backend.aws.image is this URI with its tag.
     Value: !GetAtt Repository.RepositoryUri
+  DriverPolicyArn:
+    Description: Attach this managed policy to the driver's user or role.
+    Value: !Ref DriverPolicy
   GpuCapacityProvider:
     Condition: WithGpu
     Description: backend.aws.gpu_capacity_provider (with learner = "gpu")

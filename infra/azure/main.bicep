@@ -17,7 +17,7 @@ param prefix string
 @description('Region of every resource; the run\'s backend.azure.region.')
 param location string = resourceGroup().location
 
-@description('Deploy a VNet with a subnet delegated to ACI (functions get private IPs only).')
+@description('Deploy a VNet with a subnet delegated to ACI (functions get private IPs only). Always deployed when gpuType is set: the GPU learner has TCP ingress, which needs a VNet-integrated environment.')
 param deployVnet bool = false
 
 @description('GPU of the Container Apps environment for the GPU learner; none: no environment.')
@@ -33,6 +33,9 @@ param tags object = {
   app: 'minions'
 }
 
+// TCP ingress (the GPU learner's) needs an environment with a custom VNet
+// (https://learn.microsoft.com/en-us/azure/container-apps/ingress-overview#tcp)
+var vnetEnabled = deployVnet || gpuType != 'none'
 var registryName = '${prefix}${uniqueString(resourceGroup().id)}'
 var acrPullRoleId = '7f951dda-4ed3-4680-a7ca-43fe172d538d'
 var gpuProfileTypes = {
@@ -89,7 +92,7 @@ resource acrPull 'Microsoft.Authorization/roleAssignments@2022-04-01' = {
   }
 }
 
-resource functionsNsg 'Microsoft.Network/networkSecurityGroups@2023-09-01' = if (deployVnet) {
+resource functionsNsg 'Microsoft.Network/networkSecurityGroups@2023-09-01' = if (vnetEnabled) {
   name: '${prefix}-functions'
   location: location
   tags: tags
@@ -112,7 +115,7 @@ resource functionsNsg 'Microsoft.Network/networkSecurityGroups@2023-09-01' = if 
   }
 }
 
-resource vnet 'Microsoft.Network/virtualNetworks@2023-09-01' = if (deployVnet) {
+resource vnet 'Microsoft.Network/virtualNetworks@2023-09-01' = if (vnetEnabled) {
   name: '${prefix}-vnet'
   location: location
   tags: tags
@@ -185,7 +188,7 @@ resource environment 'Microsoft.App/managedEnvironments@2024-03-01' = if (gpuTyp
         sharedKey: logs.listKeys().primarySharedKey
       }
     }
-    vnetConfiguration: deployVnet ? {
+    vnetConfiguration: vnetEnabled ? {
       infrastructureSubnetId: vnet.properties.subnets[1].id
       internal: true
     } : null
@@ -209,7 +212,7 @@ output registryServer string = registry.properties.loginServer
 output registryIdentity string = pullIdentity.id
 
 @description('backend.azure.subnet_id (empty without the VNet)')
-output subnetId string = deployVnet ? vnet.properties.subnets[0].id : ''
+output subnetId string = vnetEnabled ? vnet.properties.subnets[0].id : ''
 
 @description('backend.azure.containerapps_environment_id (empty without a GPU type)')
 output containerAppsEnvironmentId string = gpuType != 'none' ? environment.id : ''

@@ -14,13 +14,15 @@ moment: watch.py); `stop` is StopTask; `find` is ListTasks by `startedBy`.
 A Handle keeps the task ARN, cluster and capacity provider in `private`.
 
 The task definition carries where the runtime listens
-(`platform_environment`); the run's settings (`spec.environment`) and its
-token and TLS key (`spec.secrets`) reach the task as container environment
-overrides of RunTask: they are never logged, but anyone who may call
-DescribeTasks in the account can read them. In a real account the stronger
-option is Secrets Manager (`secrets` in the container definition, read by
-the execution role), at the cost of one secret per run; see
-infra/aws/README.md.
+(`platform_environment`); the run's settings (`spec.environment`) reach the
+task as container environment overrides of RunTask. Its token, TLS key and
+certificate (`spec.secrets`) never do: each is a Secrets Manager secret
+`minions/<run_id>/<name>` that the run's task definition revision names in
+`containerDefinitions[].secrets`, so ECS reads it with the execution role
+at task start and no DescribeTasks answer or task event carries it
+(secrets.py, taskdef.py). `close()` deletes the run's secrets; `stop()`
+deletes those of another run it leaves with no live task (`minions gc`),
+and both sweep secrets whose run has no task or whose expiry is past.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
+import logging
 import re
 import threading
 import time
@@ -54,6 +57,7 @@ from minions_aws import tasks
 from minions_aws.api import THROTTLING_CODES, AwsApi, BotoCoreError, ClientError, error_code
 from minions_aws.config import FARGATE_SPOT_VCPU_QUOTA, FARGATE_VCPU_QUOTA, AwsOptions
 from minions_aws.fargate import fargate_size
+from minions_aws.secrets import SecretStore
 from minions_aws.taskdef import (
     CONTAINER,
     LOG_STREAM_PREFIX,
@@ -69,6 +73,7 @@ OVERRIDES_LIMIT = 8192
 """Characters RunTask allows for all overrides together."""
 _STARTED_BY = re.compile(r"^[A-Za-z0-9_/-]{1,128}$")
 GONE = (InstanceState.STOPPED, InstanceState.FAILED)
+log = logging.getLogger(__name__)
 
 # What to do about each kind of RunTask failure, by a word of its reason.
 FAILURE_FIXES = (
@@ -118,6 +123,9 @@ class AwsBackend(Backend):
         self.options = AwsOptions.from_mapping(context.options)
         self._api: AwsApi | None = None
         self._definitions: TaskDefinitions | None = None
+        self._secrets: SecretStore | None = None
+        self._placed = False
+        """Whether this backend started a task (then close() also sweeps orphan secrets)."""
         self._rounds: dict[str, DescribeRounds] = {}
         self._ips: dict[str, str] = {}
         """IPs looked up once per task (a public IP, a GPU instance's), by task id."""
@@ -135,6 +143,7 @@ class AwsBackend(Backend):
             if self._api is None:
                 self._api = AwsApi(self.options)
                 self._definitions = TaskDefinitions(self._api, self.options)
+                self._secrets = SecretStore(self._api)
             return self._api
 
     @property
@@ -142,6 +151,13 @@ class AwsBackend(Backend):
         self.api  # noqa: B018 (builds the clients)
         assert self._definitions is not None
         return self._definitions
+
+    @property
+    def secrets(self) -> SecretStore:
+        """The runs' secrets in Secrets Manager (secrets.py)."""
+        self.api  # noqa: B018 (builds the clients)
+        assert self._secrets is not None
+        return self._secrets
 
     @property
     def interruptions(self) -> int:
@@ -231,8 +247,8 @@ class AwsBackend(Backend):
             groups.setdefault(key, []).append(spec)
         started: list[Handle] = []
         try:
-            for (_, shape, _, _), group in groups.items():
-                arn = self.definitions.arn(shape)
+            for (run_id, shape, _, _), group in groups.items():
+                arn = self.definitions.arn(shape, self._secret_arns(group), run_id)
                 for start in range(0, len(group), RUN_TASK_LIMIT):
                     batch = group[start:start + RUN_TASK_LIMIT]
                     started += self._run_batch(arn, shape, batch)
@@ -245,10 +261,25 @@ class AwsBackend(Backend):
             raise
         return started
 
+    def _secret_arns(self, group: list[LaunchSpec]) -> dict[str, str]:
+        """The Secrets Manager ARNs of the group's secrets (one run, the same values)."""
+        spec = group[0]
+        if not spec.secrets:
+            return {}
+        self._placed = True
+        try:
+            return self.secrets.ensure(spec.run_id, spec.secrets,
+                                       max(s.expires_at for s in group))
+        except (ClientError, BotoCoreError) as exc:
+            raise LaunchError(self._api_failure(
+                f"storing the run's secrets (secretsmanager:CreateSecret of "
+                f"minions/{spec.run_id}/*)", exc)) from exc
+
     def _run_batch(self, arn: str, shape: TaskShape, batch: list[LaunchSpec]) -> list[Handle]:
-        """One RunTask call for specs that differ in nothing but their expiry."""
+        """One RunTask call for specs that differ in nothing but their expiry. The
+        overrides carry the plain settings only: the secrets are in the task definition."""
         spec = batch[0]
-        values = {**spec.environment, **spec.secrets}
+        values = dict(spec.environment)
         overrides = {"containerOverrides": [{
             "name": CONTAINER,
             "environment": [{"name": k, "value": v} for k, v in sorted(values.items())]}]}
@@ -343,10 +374,16 @@ class AwsBackend(Backend):
     def _observation(self, handle: Handle, task: dict[str, Any], address: str | None
                      ) -> Observation:
         state = tasks.state_of(task)
+        private = not self.options.assign_public_ip and not task.get("containerInstanceArn")
+        if state is InstanceState.PENDING and private:
+            return Observation(state, reason=f"ECS task {task.get('lastStatus')}: "
+                               f"{tasks.STILL_PENDING}")
         if state not in GONE:
             return Observation(state, address if state is InstanceState.RUNNING else None)
         interrupted = self._note_interruption(handle, task)
         reason = tasks.stop_description(task)
+        if private and tasks.pull_failed(task):
+            reason += f". {tasks.NO_PUBLIC_IP}"
         if task.get("stoppedReason") != tasks.STOPPED_BY_US:  # its log says why it ended
             reason += f"; its log ends:\n{self._logs(handle)}"
         seen = Observation(state, reason=f"ECS task stopped: {reason}", interrupted=interrupted)
@@ -476,6 +513,22 @@ class AwsBackend(Backend):
         if stop_errors:
             raise BackendError(f"{len(stop_errors)} tasks could not be stopped: "
                                f"{stop_errors[0]}")
+        # another run's tasks (gc, or the sweep of expired ones at a run's start): its
+        # secrets go once it has no live task; this backend's own runs' go in close()
+        foreign = {h.run_id for h in by_arn.values()} - self.secrets.owned
+        if foreign:
+            self._sweep_secrets(foreign)
+
+    def _sweep_secrets(self, stopped: set[str]) -> None:
+        """Delete the secrets of runs with no live task (those just stopped at once), or
+        past their expiry; never this backend's own runs' (close() deletes those)."""
+        try:
+            self.secrets.sweep(lambda run_id: bool(self.find(run_id)), stopped,
+                               keep=self.secrets.owned)
+        except (ClientError, BotoCoreError) as exc:
+            raise BackendError(self._api_failure(
+                "deleting leftover secrets (secretsmanager:ListSecrets / DeleteSecret)",
+                exc)) from exc
 
     def _stop_quietly(self, handles: Sequence[Handle]) -> None:
         """Stop what a failed placement started; the placement's own error is what matters."""
@@ -486,17 +539,23 @@ class AwsBackend(Backend):
     def find(self, run_id: str | None = None) -> list[Handle]:
         arns: list[str] = []
         cluster = self.options.cluster
+        # One filter only. ECS: "When you specify startedBy as the filter, it must be the
+        # only filter that you use" (botocore data/ecs/2014-11-13/service-2.json,
+        # ListTasksRequest.startedBy; https://docs.aws.amazon.com/AmazonECS/latest/APIReference/API_ListTasks.html),
+        # and desiredStatus defaults to RUNNING, which covers tasks still starting:
+        # desiredStatus PENDING "doesn't return any results" (ListTasksRequest.desiredStatus).
+        params: dict[str, Any] = {"cluster": cluster}
+        if run_id:
+            params["startedBy"] = run_id
+        else:
+            params["desiredStatus"] = "RUNNING"
         try:
-            for desired in ("RUNNING", "PENDING"):
-                params: dict[str, Any] = {"cluster": cluster, "desiredStatus": desired}
-                if run_id:
-                    params["startedBy"] = run_id
-                while True:
-                    reply = self.api.call("ecs", "list_tasks", **params)
-                    arns += [a for a in reply.get("taskArns", []) if a not in arns]
-                    if not reply.get("nextToken"):
-                        break
-                    params["nextToken"] = reply["nextToken"]
+            while True:
+                reply = self.api.call("ecs", "list_tasks", **params)
+                arns += [a for a in reply.get("taskArns", []) if a not in arns]
+                if not reply.get("nextToken"):
+                    break
+                params["nextToken"] = reply["nextToken"]
             described = describe_all(partial(self._describe, cluster), arns)
         except (ClientError, BotoCoreError) as exc:
             raise BackendError(self._api_failure("ListTasks", exc)) from exc
@@ -560,6 +619,19 @@ class AwsBackend(Backend):
         return run_checks(self)
 
     def close(self) -> None:
-        with self._lock:
-            if self._api is not None:
-                self._api.close()
+        """Delete the secrets of the runs this backend placed (the core stopped their tasks
+        before), sweep orphan secrets when it placed anything, and close the clients."""
+        try:
+            if self._secrets is not None and (self._placed or self._secrets.owned):
+                owned = self._secrets.owned
+                try:
+                    self._secrets.delete_runs(owned)
+                    self._sweep_secrets(set())
+                except (ClientError, BotoCoreError, BackendError) as exc:
+                    log.warning("the secrets of run(s) %s were not all deleted: %s. Fix: "
+                                "`minions gc --backend aws --all` deletes them",
+                                ", ".join(sorted(owned)), error_code(exc) or exc)
+        finally:
+            with self._lock:
+                if self._api is not None:
+                    self._api.close()

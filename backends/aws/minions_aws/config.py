@@ -70,8 +70,10 @@ class AwsOptions:
     """Where the learner runs: fargate (CPU) or gpu (an ECS capacity provider of GPU instances)."""
     gpu_capacity_provider: str = ""
     """The cluster's capacity provider of GPU instances (learner = "gpu")."""
-    log_group: str = "/minions/functions"
-    """CloudWatch log group of the functions' output ("" sends no logs)."""
+    log_group: str = "/minions/minions/functions"
+    """CloudWatch log group of the functions' output ("" sends no logs). The default is the
+    log group of infra/aws/minions.yaml deployed as stack "minions" (the cluster's default
+    too): `/minions/${AWS::StackName}/functions`, the stack output LogGroup."""
     port: int = 50051
     """Port the runtime listens on in the task."""
     vcpu_quota: int = 6

@@ -89,6 +89,59 @@ def run_checks(backend: AwsBackend) -> list[Check]:
         checks.append(_guard("network", "check backend.aws.subnets and security_group "
                              "against the stack outputs", network))
 
+    def egress() -> Check:
+        # Without a public IP a Fargate task reaches ECR, S3 (image layers) and CloudWatch
+        # Logs only through a NAT gateway or VPC endpoints:
+        # https://docs.aws.amazon.com/AmazonECR/latest/userguide/vpc-endpoints.html
+        # (ecr.api, ecr.dkr, the S3 gateway and logs). EC2 DescribeRouteTables and
+        # DescribeVpcEndpoints (botocore data/ec2/2016-11-15/service-2.json).
+        subnets = api.call("ec2", "describe_subnets", SubnetIds=list(options.subnets))
+        vpc_of = {s["SubnetId"]: s["VpcId"] for s in subnets.get("Subnets", [])}
+        no_nat = []
+        for subnet, vpc in sorted(vpc_of.items()):
+            tables = api.call("ec2", "describe_route_tables", Filters=[
+                {"Name": "association.subnet-id", "Values": [subnet]}]).get("RouteTables")
+            if not tables:      # a subnet with no table of its own uses the VPC's main one
+                tables = api.call("ec2", "describe_route_tables", Filters=[
+                    {"Name": "vpc-id", "Values": [vpc]},
+                    {"Name": "association.main", "Values": ["true"]}]).get("RouteTables")
+            routes = [r for t in tables or [] for r in t.get("Routes", [])]
+            if not any(r.get("NatGatewayId") and r.get("DestinationCidrBlock") == "0.0.0.0/0"
+                       for r in routes):
+                no_nat.append(subnet)
+        if not no_nat:
+            return Check("private egress", True, "no public IPs; every subnet routes "
+                         "0.0.0.0/0 through a NAT gateway")
+        region = options.region
+        wanted = {f"com.amazonaws.{region}.ecr.api", f"com.amazonaws.{region}.ecr.dkr",
+                  f"com.amazonaws.{region}.s3"}
+        if options.log_group:
+            wanted.add(f"com.amazonaws.{region}.logs")
+        missing: set[str] = set()
+        for vpc in sorted({vpc_of[s] for s in no_nat}):
+            found = api.call("ec2", "describe_vpc_endpoints", Filters=[
+                {"Name": "vpc-id", "Values": [vpc]},
+                {"Name": "service-name", "Values": sorted(wanted)}]).get("VpcEndpoints", [])
+            have = {e.get("ServiceName") for e in found
+                    if str(e.get("State", "available")).lower() == "available"}
+            missing |= wanted - have
+        if missing:
+            names = sorted(m.removeprefix(f"com.amazonaws.{region}.") for m in missing)
+            return Check("private egress", False, "assign_public_ip = false, and the subnets "
+                         f"{', '.join(no_nat)} have no NAT route and no VPC endpoints for "
+                         f"{', '.join(names)}: "
+                         "tasks there cannot pull their image",
+                         "deploy infra/aws/minions.yaml with PrivateSubnets=nat or "
+                         "PrivateSubnets=endpoints and use its PrivateSubnets output, or set "
+                         "backend.aws.assign_public_ip = true with the public Subnets")
+        return Check("private egress", True, "no public IPs; the VPC has endpoints for "
+                     + ", ".join(sorted(wanted)))
+
+    if options.subnets and not options.assign_public_ip:
+        checks.append(_guard("private egress", "allow ec2:DescribeRouteTables and "
+                             "ec2:DescribeVpcEndpoints, or check the subnets' routes by hand",
+                             egress))
+
     def role(name: str, arn: str) -> Callable[[], Check]:
         def body() -> Check:
             found = api.call("iam", "get_role", RoleName=arn.rsplit("/", 1)[-1])

@@ -1,9 +1,18 @@
-"""Task definitions: one per role, image and size, registered once and reused.
+"""Task definitions: one family per role, image and size; one revision per run.
 
 The family name carries the role, the size and a digest of the whole
-definition, so an existing family is always the definition wanted (no
-re-registration, no drift), and `find` can read a task's role and
-size from its task definition ARN even after StopTask dropped its tags.
+definition but its secrets, so a family's revisions differ only in the
+run's secret ARNs, and `find` can read a task's role and size from its
+task definition ARN even after StopTask dropped its tags.
+
+Why a revision per run: ECS injects a secret only from the task
+definition (`containerDefinitions[].secrets`, botocore ecs service-2.json
+shape `Secret`); RunTask's `ContainerOverride` has no `secrets`. A run's
+secret ARNs are fixed for the run (secrets.py), so each run registers one
+revision per shape it places (tagged with the run id) and every RunTask of
+the run uses it; a second backend of the same run (a resumed driver) finds
+it as the family's latest ACTIVE revision and reuses it. Families stay few
+(no family per run), and concurrent runs never share a revision.
 """
 
 from __future__ import annotations
@@ -12,11 +21,13 @@ import hashlib
 import json
 import re
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from minions.backend import platform_environment
-from minions_aws.api import AwsApi, ClientError
+from minions.errors import LaunchError
+from minions_aws.api import AwsApi, ClientError, error_code
 from minions_aws.config import AwsOptions
 
 CONTAINER = "runtime"
@@ -49,8 +60,10 @@ def parse_family(family: str) -> TaskShape | None:
     return TaskShape(match["role"], int(match["cpu"]), int(match["mem"]), int(match["gpus"]))
 
 
-def definition(options: AwsOptions, shape: TaskShape) -> dict[str, Any]:
-    """The RegisterTaskDefinition parameters for `shape` (family included)."""
+def definition(options: AwsOptions, shape: TaskShape, secrets: Mapping[str, str] | None = None,
+               run_id: str = "") -> dict[str, Any]:
+    """The RegisterTaskDefinition parameters for `shape` (family included), with
+    `secrets` (secret ARN by environment name) in the container definition."""
     container: dict[str, Any] = {
         "name": CONTAINER,
         "image": shape.image,
@@ -89,8 +102,42 @@ def definition(options: AwsOptions, shape: TaskShape) -> dict[str, Any]:
     digest = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:10]
     family = (f"{options.family_prefix}-{shape.role}-c{shape.cpu_units}-m{shape.memory_mib}"
               f"-g{shape.gpus}-{digest}")
-    return {"family": family, **body,
-            "tags": [{"key": "minions:role", "value": shape.role}]}
+    if secrets:
+        # ECS reads each with the execution role at task start (botocore ecs
+        # service-2.json, `ContainerDefinition.secrets` / `Secret`: valueFrom is the full ARN)
+        container["secrets"] = secret_list(secrets)
+    tags = [{"key": "minions:role", "value": shape.role}]
+    if run_id:
+        tags.append({"key": "minions:run", "value": run_id})
+    return {"family": family, **body, "tags": tags}
+
+
+def secret_list(secrets: Mapping[str, str]) -> list[dict[str, str]]:
+    return [{"name": k, "valueFrom": v} for k, v in sorted(secrets.items())]
+
+
+NOT_FOUND = "Unable to describe task definition"
+"""What ECS answers (a ClientException) to DescribeTaskDefinition of a family it has
+never registered; moto answers the same (moto/ecs/exceptions.py,
+TaskDefinitionNotFoundException)."""
+
+
+def missing(exc: ClientError) -> bool:
+    """True when DescribeTaskDefinition failed because the family does not exist; any other
+    failure (a denied call above all) must not be taken as 'register a new one'."""
+    return error_code(exc) == "ClientException" and NOT_FOUND.lower() in str(exc).lower()
+
+
+def describe_failure(family: str, exc: ClientError) -> str:
+    code = error_code(exc)
+    if code in ("AccessDeniedException", "AccessDenied", "UnauthorizedOperation"):
+        fix = ("allow ecs:DescribeTaskDefinition (and ecs:RegisterTaskDefinition) to the "
+               "driver: the DriverPolicy of infra/aws/minions.yaml, or the policy in "
+               "infra/aws/README.md")
+    else:
+        fix = "run `minions doctor --backend aws`"
+    return (f"DescribeTaskDefinition of {family} failed: {exc}. It is not taken as a missing "
+            f"family (that would register a new revision on every run). Fix: {fix}")
 
 
 class TaskDefinitions:
@@ -104,22 +151,30 @@ class TaskDefinitions:
         self.registered = 0
         """How many this backend registered (the rest existed already)."""
 
-    def arn(self, shape: TaskShape) -> str:
-        params = definition(self.options, shape)
+    def arn(self, shape: TaskShape, secrets: Mapping[str, str] | None = None,
+            run_id: str = "") -> str:
+        """The revision for `shape` that references these secrets (secret ARN by
+        environment name): the family's latest when it does and is ACTIVE, else a new one."""
+        params = definition(self.options, shape, secrets, run_id)
         family = params["family"]
+        key = f"{family} {json.dumps(secret_list(secrets or {}))}"
         with self._lock:
-            if family in self._arns:
-                return self._arns[family]
+            if key in self._arns:
+                return self._arns[key]
             try:
                 found = self.api.call("ecs", "describe_task_definition", taskDefinition=family)
                 existing = found["taskDefinition"]
-                arn = existing["taskDefinitionArn"] if existing.get("status") == "ACTIVE" \
-                    else None
-            except ClientError:
+                same = existing["containerDefinitions"][0].get("secrets", []) == \
+                    params["containerDefinitions"][0].get("secrets", [])
+                arn = existing["taskDefinitionArn"] \
+                    if existing.get("status") == "ACTIVE" and same else None
+            except ClientError as exc:
+                if not missing(exc):
+                    raise LaunchError(describe_failure(family, exc)) from exc
                 arn = None       # no such family yet
             if arn is None:
                 made = self.api.call("ecs", "register_task_definition", **params)
                 arn = made["taskDefinition"]["taskDefinitionArn"]
                 self.registered += 1
-            self._arns[family] = str(arn)
+            self._arns[key] = str(arn)
             return str(arn)

@@ -18,6 +18,30 @@ STOPPED_BY_US = "minions: terminated"
 """The reason StopTask records for our own stops."""
 
 
+PULL_FAILURES = ("CannotPullContainerError", "ResourceInitializationError")
+"""How ECS's reasons start when a task could not pull its image, or its registry auth,
+secrets or log setup, before its container started
+(https://docs.aws.amazon.com/AmazonECS/latest/developerguide/stopped-task-error-codes.html)."""
+NO_PUBLIC_IP = (
+    "the task has no public IP (backend.aws.assign_public_ip = false), so it reaches ECR, "
+    "S3 and CloudWatch Logs only through its subnets' NAT gateway or VPC endpoints; without "
+    "them it cannot pull its image. Fix: deploy infra/aws/minions.yaml with "
+    "PrivateSubnets=nat or PrivateSubnets=endpoints and use its PrivateSubnets output, or set "
+    "assign_public_ip = true (`minions doctor --backend aws` checks the subnets' routes)")
+
+STILL_PENDING = (
+    "it has no public IP (assign_public_ip = false): if it never starts, its subnets may "
+    "lack the NAT gateway or VPC endpoints (ECR, S3, CloudWatch Logs) it pulls its image "
+    "through; `minions doctor --backend aws` checks their routes")
+
+
+def pull_failed(task: dict[str, Any]) -> bool:
+    """True when the task stopped because it could not pull its image (or registry auth)."""
+    reasons = [str(task.get("stoppedReason") or "")] + [
+        str(c.get("reason") or "") for c in task.get("containers") or []]
+    return any(r.startswith(PULL_FAILURES) or f" {PULL_FAILURES[0]}" in r for r in reasons)
+
+
 def task_id(task_arn: str) -> str:
     return task_arn.rsplit("/", 1)[-1]
 

@@ -53,6 +53,8 @@ PORT = 50051
 CREDENTIALS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
                "AWS_SESSION_TOKEN": "testing", "AWS_DEFAULT_REGION": REGION,
                "AWS_REGION": REGION}
+ENDPOINTS = ("ecr.api", "ecr.dkr", "logs", "secretsmanager")
+"""Interface endpoints of the seeded VPC (besides the S3 gateway)."""
 SPOT_REASON = "Your Spot Task was interrupted."
 EXITED_REASON = "Essential container in task exited"
 TRUST = json.dumps({"Version": "2012-10-17", "Statement": [{
@@ -101,6 +103,16 @@ class MotoAws:
         ec2, ecs, iam = self.client("ec2"), self.client("ecs"), self.client("iam")
         vpc = ec2.create_vpc(CidrBlock="10.0.0.0/16")["Vpc"]["VpcId"]
         subnet = ec2.create_subnet(VpcId=vpc, CidrBlock="10.0.1.0/24")["Subnet"]["SubnetId"]
+        # tasks get no public IP here (assign_public_ip = false): the subnet is private, with
+        # the VPC endpoints of infra/aws/minions.yaml's PrivateSubnets=endpoints
+        routes = ec2.create_route_table(VpcId=vpc)["RouteTable"]["RouteTableId"]
+        ec2.associate_route_table(RouteTableId=routes, SubnetId=subnet)
+        ec2.create_vpc_endpoint(VpcId=vpc, ServiceName=f"com.amazonaws.{REGION}.s3",
+                                VpcEndpointType="Gateway", RouteTableIds=[routes])
+        for service in ENDPOINTS:
+            ec2.create_vpc_endpoint(VpcId=vpc, ServiceName=f"com.amazonaws.{REGION}.{service}",
+                                    VpcEndpointType="Interface", SubnetIds=[subnet],
+                                    PrivateDnsEnabled=True)
         group = ec2.create_security_group(GroupName="minions-functions",
                                           Description="gRPC from the driver", VpcId=vpc)
         ec2.authorize_security_group_ingress(
@@ -120,6 +132,22 @@ class MotoAws:
         self.client("logs").create_log_group(logGroupName=LOG_GROUP)
         return Account(subnet, group["GroupId"], roles[0], roles[1])
 
+    def add_vpc(self, cidr: str, nat: bool = False) -> str:
+        """A subnet of a new VPC with no VPC endpoints: a NAT gateway's default route when
+        `nat`, else only the local route (its tasks could not pull an image privately)."""
+        ec2 = self.client("ec2")
+        vpc = ec2.create_vpc(CidrBlock=cidr)["Vpc"]["VpcId"]
+        subnet = ec2.create_subnet(VpcId=vpc, CidrBlock=cidr.replace("/16", "/24"))
+        subnet_id = subnet["Subnet"]["SubnetId"]
+        if nat:
+            routes = ec2.create_route_table(VpcId=vpc)["RouteTable"]["RouteTableId"]
+            ec2.associate_route_table(RouteTableId=routes, SubnetId=subnet_id)
+            address = ec2.allocate_address(Domain="vpc")["AllocationId"]
+            gateway = ec2.create_nat_gateway(SubnetId=subnet_id, AllocationId=address)
+            ec2.create_route(RouteTableId=routes, DestinationCidrBlock="0.0.0.0/0",
+                             NatGatewayId=gateway["NatGateway"]["NatGatewayId"])
+        return subnet_id
+
     def add_gpu_capacity(self, name: str = "minions-gpu") -> str:
         """A GPU instance registered with the cluster, behind an EC2 capacity provider."""
         ec2, ecs = self.client("ec2"), self.client("ecs")
@@ -137,11 +165,18 @@ class MotoAws:
         return name
 
     def running_tasks(self, started_by: str | None = None) -> list[str]:
+        """Tasks whose desired status is RUNNING (of one `startedBy`): listed by status and
+        filtered by describing them, since ECS takes startedBy only as the sole filter."""
         ecs = self.client("ecs")
-        params: dict[str, Any] = {"cluster": CLUSTER, "desiredStatus": "RUNNING"}
-        if started_by:
-            params["startedBy"] = started_by
-        return list(ecs.list_tasks(**params)["taskArns"])
+        arns = list(ecs.list_tasks(cluster=CLUSTER, desiredStatus="RUNNING")["taskArns"])
+        if not started_by or not arns:
+            return arns
+        found = []
+        for chunk in (arns[i:i + 100] for i in range(0, len(arns), 100)):
+            found += [t["taskArn"] for t in ecs.describe_tasks(cluster=CLUSTER,
+                                                               tasks=chunk)["tasks"]
+                      if t.get("startedBy") == started_by]
+        return found
 
     def interrupt(self, task_arn: str) -> None:
         """What Fargate Spot does when it takes capacity back (moto has no stop code)."""
@@ -182,6 +217,9 @@ class DataPlane:
         self.started: Counter[str] = Counter()
         self._ecs = moto.client("ecs")
         self._logs = moto.client("logs")
+        self._secrets = moto.client("secretsmanager")
+        self.environments: dict[str, dict[str, str]] = {}
+        """The environment each task's runtime got, secrets resolved (for tests)."""
         self._definitions: dict[str, dict[str, Any]] = {}
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -237,6 +275,17 @@ class DataPlane:
         for override in (task.get("overrides") or {}).get("containerOverrides", []):
             if override.get("name") == container["name"]:
                 env.update({e["name"]: e["value"] for e in override.get("environment", [])})
+        # what the ECS agent does at task start with the execution role: each of the
+        # container's `secrets` (botocore ecs service-2.json, shape `Secret`) read from
+        # Secrets Manager into the environment; a secret it cannot read fails the task
+        for secret in container.get("secrets", []):
+            try:
+                value = self._secrets.get_secret_value(SecretId=secret["valueFrom"])
+            except Exception as exc:   # botocore's ClientError, any code
+                raise SecretUnavailable(
+                    f"{SECRETS_REASON}: failed to fetch secret {secret['valueFrom']} from "
+                    f"secrets manager: {exc}") from exc
+            env[secret["name"]] = value["SecretString"]
         return env
 
     def _start(self, task: dict[str, Any]) -> None:
@@ -244,7 +293,15 @@ class DataPlane:
         tid = task_id(arn)
         folder = self.root / "containers"
         env = {k: v for k, v in os.environ.items() if not k.startswith(("MINIONS_", "AWS_"))}
-        env.update(self._environment(task))
+        try:
+            env.update(self._environment(task))
+        except SecretUnavailable as exc:
+            with self._lock:
+                self.skipped.add(arn)
+            self._ecs.stop_task(cluster=CLUSTER, task=arn, reason=str(exc)[:1024])
+            return
+        with self._lock:
+            self.environments[arn] = dict(env)
         port_path = folder / f"{tid}.port"
         env.update({"MINIONS_HOST": "127.0.0.1", "MINIONS_PORT": "0",
                     "MINIONS_PORT_FILE": str(port_path), "MINIONS_INSTANCE_ID": tid})
@@ -323,10 +380,27 @@ def task_id(task_arn: str) -> str:
     return task_arn.rsplit("/", 1)[-1]
 
 
+SECRETS_REASON = ("ResourceInitializationError: unable to pull secrets or registry auth: "
+                  "execution resource retrieval failed: unable to retrieve secret from asm")
+"""ECS's stoppedReason when the agent cannot read a task's secret
+(https://docs.aws.amazon.com/AmazonECS/latest/developerguide/stopped-task-error-codes.html)."""
+
+
+class SecretUnavailable(Exception):
+    """A task's secret the execution role cannot read: the task fails to start."""
+
+
 # ----------------------------------------------------------------------------- faults
 THROTTLE = "throttle"
 CAPACITY = "capacity"
+DENIED = "denied"
 PASS = "pass"
+LIST_TASKS_FILTERS = ("containerInstance", "family", "serviceName", "launchType",
+                      "desiredStatus")
+PULL_FAILURES = ("CannotPullContainerError", "ResourceInitializationError")
+"""How ECS's stoppedReason starts when a task could not pull its image or secrets
+(https://docs.aws.amazon.com/AmazonECS/latest/developerguide/stopped-task-error-codes.html):
+stop code TaskFailedToStart."""
 CAPACITY_REASON = ("Capacity is unavailable at this time. Please try again later or in a "
                    "different availability zone")
 
@@ -393,6 +467,39 @@ class FaultProxy:
         if action == THROTTLE:
             return self._reply(request, 400, {"__type": "ThrottlingException",
                                               "message": "Rate exceeded"})
+        if action == DENIED:
+            return self._reply(request, 400, {
+                "__type": "AccessDeniedException",
+                "message": f"User: arn:aws:iam::{ACCOUNT}:user/driver is not authorized to "
+                           f"perform: ecs:{operation} because no identity-based policy "
+                           "allows the ecs:" + operation + " action"})
+        if operation == "ListTasks":
+            params = json.loads(body or b"{}")
+            # "When you specify startedBy as the filter, it must be the only filter that you
+            # use" (botocore data/ecs/2014-11-13/service-2.json, ListTasksRequest.startedBy);
+            # moto filters by all of them.
+            others = [k for k in LIST_TASKS_FILTERS if params.get(k)]
+            if params.get("startedBy") and others:
+                return self._reply(request, 400, {
+                    "__type": "InvalidParameterException",
+                    "message": "startedBy must be the only filter of ListTasks, not with "
+                               + ", ".join(others)})
+            # "The default status filter is RUNNING" (ListTasksRequest.desiredStatus); moto
+            # lists every status when none is given.
+            params.setdefault("desiredStatus", "RUNNING")
+            body = json.dumps(params).encode()
+        if operation == "RegisterTaskDefinition":
+            params = json.loads(body or b"{}")
+            # ECS reads a container's secrets with the task execution role, and refuses a
+            # definition with secrets but none ("Pass Secrets Manager secrets through Amazon
+            # ECS environment variables", https://docs.aws.amazon.com/AmazonECS/latest/developerguide/secrets-envvar-secrets-manager.html);
+            # moto registers it
+            if any(c.get("secrets") for c in params.get("containerDefinitions", [])) \
+                    and not params.get("executionRoleArn"):
+                return self._reply(request, 400, {
+                    "__type": "ClientException",
+                    "message": "When you are specifying container secrets, you must also "
+                               "specify a value for 'executionRoleArn'."})
         if action == CAPACITY:
             count = json.loads(body).get("count", 1)
             return self._reply(request, 200, {"tasks": [], "failures": [
@@ -405,9 +512,12 @@ class FaultProxy:
         status, headers, data = self._forward(request, method, body)
         if operation == "DescribeTasks" and status == 200:
             reply = json.loads(data)
+            plan.bodies.setdefault("DescribeTasks reply", []).append(reply)
             for task in reply.get("tasks", []):
                 if str(task.get("stoppedReason", "")).startswith(SPOT_REASON):
                     task["stopCode"] = "SpotInterruption"
+                elif str(task.get("stoppedReason", "")).startswith(PULL_FAILURES):
+                    task["stopCode"] = "TaskFailedToStart"
             data = json.dumps(reply).encode()
         self._send(request, status, headers, data)
 

@@ -55,7 +55,8 @@ def metrics(run_dir: Path) -> list[dict[str, Any]]:
 
 @pytest.mark.slow
 def test_deploy_trains_cartpole_on_fargate_billed_by_the_fargate_sheet(
-        tmp_path: Path, aws: dict[str, Any], moto: MotoAws, plane: DataPlane) -> None:
+        tmp_path: Path, aws: dict[str, Any], moto: MotoAws, plane: DataPlane,
+        proxy: FaultProxy) -> None:
     config = write_config(tmp_path, aws)
     before = dict(plane.started)
     result = subprocess.run(
@@ -83,13 +84,19 @@ def test_deploy_trains_cartpole_on_fargate_billed_by_the_fargate_sheet(
     assert {(r["resources"]["vcpus"], r["resources"]["memory_gb"]) for r in records} == \
         {(1.0, 2.0)}
     assert moto.running_tasks("aws-e2e") == []
-    # the run's secrets went to the tasks as overrides, and to no file or output of the run
+    # the run's secrets reached the tasks from Secrets Manager (the run trained: its
+    # runtimes had the token), and no RunTask, DescribeTasks answer, file or output of
+    # the run holds them; the run deleted them at its end
     ecs = moto.client("ecs")
     arns = ecs.list_tasks(cluster=CLUSTER, startedBy="aws-e2e", desiredStatus="STOPPED")
     [task, *_] = ecs.describe_tasks(cluster=CLUSTER, tasks=arns["taskArns"][:1])["tasks"]
-    env = {e["name"]: e["value"]
-           for e in task["overrides"]["containerOverrides"][0]["environment"]}
+    env = plane.environments[task["taskArn"]]
     secrets = [env["MINIONS_TOKEN"].encode(), env["MINIONS_TLS_KEY"].encode()]
+    pem_line = env["MINIONS_TLS_KEY"].splitlines()[1]          # JSON escapes the newlines
+    recorded = json.dumps(proxy.plan.bodies["RunTask"] + proxy.plan.bodies["DescribeTasks reply"])
+    assert env["MINIONS_TOKEN"] not in recorded and pem_line not in recorded
+    assert moto.client("secretsmanager").list_secrets(
+        Filters=[{"Key": "name", "Values": ["minions/aws-e2e/"]}])["SecretList"] == []
     files = [p for p in run_dir.rglob("*") if p.is_file()]
     assert [p.name for p in files if any(s in p.read_bytes() for s in secrets)] == []
     assert not any(s.decode() in result.stdout + result.stderr for s in secrets)
@@ -122,6 +129,8 @@ def test_gc_stops_the_tasks_a_killed_driver_left_found_by_started_by(
     assert gc.exit_code == 0, gc.output
     assert f"{len(left)} leftover instance(s) removed" in gc.output
     assert moto.running_tasks("aws-killed") == []
+    assert moto.client("secretsmanager").list_secrets(   # and its secrets (secrets.py)
+        Filters=[{"Key": "name", "Values": ["minions/aws-killed/"]}])["SecretList"] == []
     assert plane.wait_quiet() == []
 
 

@@ -110,8 +110,9 @@ def test_run_task_batches_of_ten_with_network_tags_and_started_by(
         assert body["capacityProviderStrategy"] == [{"capacityProvider": "FARGATE", "weight": 1}]
         env = {e["name"]: e["value"]
                for e in body["overrides"]["containerOverrides"][0]["environment"]}
-        # the spec's environment and secrets, unchanged, and nothing the backend made up
-        assert env == {**specs[0].environment, **specs[0].secrets}
+        # the spec's environment, unchanged, and nothing the backend made up; its secrets
+        # are in the task definition, as Secrets Manager references (test_aws_secrets.py)
+        assert env == dict(specs[0].environment)
         assert len(moto.running_tasks("contract")) == 23
         assert {h.instance_id for h in backend.find("contract")} == \
             {h.instance_id for h in handles}

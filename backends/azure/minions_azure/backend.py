@@ -5,8 +5,10 @@ runtime's gRPC port on a public IP (or a private IP in a delegated subnet),
 the spec's secrets (the run token, the TLS pair) as secure environment
 variables, and tags that carry the run id, role and expiry, which is how
 `find` sees a run's groups after a driver crash. A GPU learner is a
-Container Apps job on a serverless GPU workload profile
-(`learner_kind = "containerapps"`, aca.py). The SDK clients are the real
+Container App with external TCP ingress on a serverless GPU workload profile
+(`learner_kind = "containerapps"`, aca.py), reached at the FQDN and port ARM
+reports for it; it is created, tagged, found and deleted like a group. The
+SDK clients are the real
 ones; `endpoint`, `ca_bundle` and `static_token` point them at a local ARM
 emulator in tests.
 
@@ -16,11 +18,10 @@ container's state, exit code and events), and those are what say whether a
 function runs or why it stopped. A gone group is STOPPED; a stopped or failed
 one says why: ARM's error for its create when this backend placed it (a bad
 image: InaccessibleImage), the container's exit code and events, and the tail
-of its log. A job is observed by one GET of its execution.
+of its log. A learner app is observed by one GET of the app (and one of its
+latest revision while that is not ready: the revision says whether it failed).
 
-A job's execution starts on the first `observe` that finds the job
-provisioned (`place` returns at once, and a job cannot start before ARM has
-created it); only the backend that placed a job starts it. `interrupted` is
+`interrupted` is
 always False: ACI gives Spot capacity only to groups without inbound
 connectivity (SpotPriorityContainerGroupNotSupportedForInboundConnectivity),
 and every function here serves on an inbound port, so nothing is ever Spot.
@@ -28,13 +29,13 @@ and every function here serves on an inbound port, so nothing is ever Spot.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from typing import Any
 
 from azure.core.exceptions import AzureError, ResourceNotFoundError
@@ -51,16 +52,24 @@ from minions.backend import (
     PriceSheet,
     Resources,
 )
-from minions.errors import BackendError, LaunchError, MinionsError
+from minions.errors import BackendError, ConfigError, LaunchError, MinionsError
 from minions_azure import aca, aci
 from minions_azure.arm import (
-    CreatePacer,
     Retrier,
     client_kwargs,
+    create_pacer,
+    delete_pacer,
     make_credential,
 )
 from minions_azure.config import AzureOptions
-from minions_azure.errors import error_code, explain, is_transient, launch_error
+from minions_azure.errors import (
+    OPERATION_FAILED,
+    error_code,
+    explain,
+    hint_from_text,
+    is_transient,
+    launch_error,
+)
 from minions_azure.prices import aca_gpu_sheet, price_sheet
 
 log = logging.getLogger("minions.azure")
@@ -81,21 +90,17 @@ class AzureBackend(Backend):
         super().__init__(context)
         self.options = AzureOptions.from_mapping(context.options)
         self.retrier = Retrier(self.options)
-        self.pacer = CreatePacer(self.options.creates_per_hour, 3600.0,
-                                 self.options.create_spacing_s)
+        self.pacer = create_pacer(self.options)
+        """ACI's create limits: per hour and per 5 minutes (arm.ACI_LIMITS_DOC)."""
+        self.delete_pacer = delete_pacer(self.options)
+        """ACI's delete limits: per hour and per 5 minutes; a delete waits, never fails."""
         self._aci: Any = None
         self._aca: Any = None
         self._observer: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
-        """Guards the clients, the observer and the three maps below."""
+        """Guards the clients, the observer and the map below."""
         self._creates: dict[str, LROPoller[Any]] = {}
         """Create operations of what this backend placed, until they succeed."""
-        self._executions: dict[str, str] = {}
-        """The execution of each job, once started (or found)."""
-        self._stopping: set[str] = set()
-        """Jobs stop() was asked for: none of them is started after that."""
-        self._start_lock = threading.Lock()
-        """Held while a job's execution starts, so it starts once, and never after stop()."""
 
     @property
     def observe_interval_s(self) -> float:  # type: ignore[override]
@@ -133,7 +138,7 @@ class AzureBackend(Backend):
     def _arm(self, what: str, fn: Callable[[], Any]) -> Any:
         return self.retrier.call(what, fn)
 
-    def _uses_jobs(self, role: str) -> bool:
+    def _uses_apps(self, role: str) -> bool:
         return role == "learner" and self.options.learner_kind == KIND_ACA
 
     # ------------------------------------------------------------------ prices
@@ -142,7 +147,7 @@ class AzureBackend(Backend):
 
     def price_sheet_for(self, role: str) -> PriceSheet:
         """A GPU learner runs on Container Apps and is billed at its rates."""
-        if self._uses_jobs(role):
+        if self._uses_apps(role):
             return aca_gpu_sheet(self.options)
         return price_sheet()
 
@@ -150,6 +155,8 @@ class AzureBackend(Backend):
     def place(self, specs: Sequence[LaunchSpec]) -> list[Handle]:
         self.options.require_target()
         self.options.require_image()
+        if any(self._uses_apps(spec.role) for spec in specs):
+            self.options.require_learner()
         placed: list[Handle] = []
         try:
             for spec in specs:
@@ -163,29 +170,37 @@ class AzureBackend(Backend):
 
     def _place(self, spec: LaunchSpec) -> Handle:
         requested_at = round(time.time(), 3)  # as its tag says: a found handle is the same
-        if self._uses_jobs(spec.role):
+        if self._uses_apps(spec.role):
             kind = KIND_ACA
-            name = aci.group_name(spec.run_id[:12], spec.role)[:32]
-            model: Any = aca.job(spec, name, self.options, requested_at,
-                                 int(max(60.0, spec.expires_at - requested_at)))
+            name = aci.group_name(spec.run_id[:12], spec.role)[:aca.NAME_LIMIT]
+            # Container Apps runs (and bills) a listed CPU/memory pair: as asked, or the next
+            # one up with sizing = round_up
+            sized, _ = aca.aca_size(spec.resources, self.options,
+                                    f"run.{spec.role}_vcpus / run.{spec.role}_memory_gb")
+            spec = replace(spec, resources=sized)
+            model: Any = aca.container_app(spec, name, self.options, requested_at)
         else:
             kind = KIND_ACI
             name = aci.group_name(spec.run_id, spec.role)
+            # ACI runs (and bills) the size it takes: as asked, or the next one up
+            spec = replace(spec, resources=aci.aci_size(
+                spec.resources, self.options, f"run.{spec.role}_vcpus / "
+                f"run.{spec.role}_memory_gb"))
             model = aci.container_group(spec, name, self.options, requested_at)
         self.pacer.acquire()
         rg = self.options.resource_group
         try:
             if kind == KIND_ACA:
                 client = self._aca_client()
-                poller = self._arm(f"create job {name}", lambda: (
-                    client.jobs.begin_create_or_update(rg, name, model)))
+                poller = self._arm(f"create app {name}", lambda: (
+                    client.container_apps.begin_create_or_update(rg, name, model)))
             else:
                 groups = self._aci_client().container_groups
                 poller = self._arm(f"create group {name}", lambda: (
                     groups.begin_create_or_update(rg, name, model)))
         except AzureError as exc:
             # a create that failed after ARM took it must not be left behind either
-            self._delete(kind, name, None)
+            self._delete(kind, name)
             raise launch_error(exc, f"creating {name}") from None
         with self._lock:
             self._creates[name] = poller
@@ -218,7 +233,7 @@ class AzureBackend(Backend):
 
     def _observe(self, handle: Handle) -> Observation:
         if handle.private.get("kind") == KIND_ACA:
-            return self._observe_job(handle)
+            return self._observe_app(handle)
         return self._observe_group(handle)
 
     def _observe_group(self, handle: Handle) -> Observation:
@@ -236,7 +251,11 @@ class AzureBackend(Backend):
             try:  # ARM's operation has the reason of a failed create, in its error code
                 done = self._provisioned(poller, name, FAILURE_WAIT_S if state in GONE else 0.0)
             except LaunchError as exc:
-                return Observation(InstanceState.FAILED, reason=str(exc))
+                if OPERATION_FAILED not in str(exc):
+                    return Observation(InstanceState.FAILED, reason=str(exc))
+                # the operation's status said Failed and no more: the group's events say why
+                return Observation(InstanceState.FAILED, reason=(
+                    f"{exc}; container group {name}: {why}{hint_from_text(why)}"))
             if done:
                 with self._lock:
                     self._creates.pop(name, None)
@@ -247,85 +266,55 @@ class AzureBackend(Backend):
                                              f"{self._logs(name)}")
         return Observation(state, reason=f"container group {name}: {why}")
 
-    def _observe_job(self, handle: Handle) -> Observation:
+    def _observe_app(self, handle: Handle) -> Observation:
         name = handle.instance_id
+        app = self._get_app(name)
         with self._lock:
-            execution = handle.private.get("execution") or self._executions.get(name)
-        if not execution:
-            found = self._execution(handle)
-            if isinstance(found, Observation):
-                return found
-            execution = found
-        client, rg = self._aca_client(), self.options.resource_group
-        try:
-            run = self._arm(f"get execution {execution}",
-                            lambda: client.job_execution(rg, name, execution))
-        except ResourceNotFoundError:
-            return Observation(InstanceState.STOPPED, reason=f"GPU learner job {name} is gone "
-                                                             f"(its execution {execution} too)")
-        except AzureError as exc:
-            raise BackendError(explain(exc, f"reading execution {execution} of job {name}")
-                               ) from None
-        state, why = aca.execution_state(run)
-        if state == InstanceState.RUNNING:
-            return Observation(state, self.options.learner_address)
-        fix = (" (if it stays so, check the GPU quota of the Container Apps environment)"
-               if state == InstanceState.PENDING else "")
-        return Observation(state, reason=f"GPU learner job {name}: {why}{fix}")
-
-    def _execution(self, handle: Handle) -> str | Observation:
-        """The job's execution, started here once ARM has provisioned a job this backend
-        placed; for one another driver placed, the execution it started. An Observation
-        when there is none (yet)."""
-        name = handle.instance_id
-        with self._lock:
-            poller, stopping = self._creates.get(name), name in self._stopping
-        if poller is None and not stopping:
-            return self._listed_execution(name)
-        try:
-            if poller is not None and not self._provisioned(poller, name):
-                return Observation(InstanceState.PENDING, reason=f"job {name} is being created")
-        except LaunchError as exc:
-            return Observation(InstanceState.FAILED, reason=str(exc))
-        with self._start_lock:
-            with self._lock:
-                known, stopping = self._executions.get(name), name in self._stopping
-            if known:
-                return known
-            if stopping:
-                return Observation(InstanceState.STOPPED,
-                                   reason=f"job {name} was stopped before its execution started")
-            client, rg = self._aca_client(), self.options.resource_group
-            try:
-                started = self._arm(f"start job {name}",
-                                    lambda: client.jobs.begin_start(rg, name).result())
-            except ResourceNotFoundError:
-                return Observation(InstanceState.STOPPED, reason=f"job {name} is gone")
-            except AzureError as exc:
-                return Observation(InstanceState.FAILED,
-                                   reason=explain(exc, f"starting GPU learner job {name}"))
-            with self._lock:
-                self._executions[name] = started.name
+            poller = self._creates.get(name)
+            if app is None:
                 self._creates.pop(name, None)
-        log.info("started execution %s of job %s", started.name, name)
-        return str(started.name)
+        if app is None:
+            return Observation(InstanceState.STOPPED,
+                               reason=f"GPU learner app {name} is gone (it was deleted)")
+        state, why = aca.app_state(app)
+        if state == InstanceState.PENDING:   # is its revision failing, or just starting?
+            state, why = aca.app_state(app, self._get_revision(app))
+        if poller is not None and (poller.done() or state in GONE):
+            try:  # ARM's operation has the reason of a failed create, in its error code
+                done = self._provisioned(poller, name, FAILURE_WAIT_S if state in GONE else 0.0)
+            except LaunchError as exc:
+                return Observation(InstanceState.FAILED, reason=f"{exc} (the app: {why})")
+            if done:
+                with self._lock:
+                    self._creates.pop(name, None)
+        if state == InstanceState.RUNNING:
+            return Observation(state, aca.app_address(app))
+        fix = (" (if it stays so, check the GPU quota of the Container Apps environment and "
+               "that it has a custom VNet: TCP ingress needs one)"
+               if state == InstanceState.PENDING else "")
+        return Observation(state, reason=f"GPU learner app {name}: {why}{fix}")
 
-    def _listed_execution(self, name: str) -> str | Observation:
-        client, rg = self._aca_client(), self.options.resource_group
+    def _get_app(self, name: str) -> Any:
+        apps = self._aca_client().container_apps
         try:
-            executions = self._arm(f"list executions of {name}",
-                                   lambda: list(client.jobs_executions.list(rg, name)))
+            return self._arm(f"get app {name}",
+                             lambda: apps.get(self.options.resource_group, name))
         except ResourceNotFoundError:
-            return Observation(InstanceState.STOPPED, reason=f"job {name} is gone")
+            return None
         except AzureError as exc:
-            raise BackendError(explain(exc, f"listing the executions of job {name}")) from None
-        latest = aca.latest_execution(executions)
-        if latest is None or not latest.name:
-            return Observation(InstanceState.PENDING, reason=f"job {name} has no execution: "
-                               "the driver that placed it never started one")
-        with self._lock:
-            self._executions[name] = latest.name
-        return str(latest.name)
+            raise BackendError(explain(exc, f"reading GPU learner app {name}")) from None
+
+    def _get_revision(self, app: Any) -> Any:
+        """The app's latest revision; None when it has none yet or it cannot be read."""
+        revision = app.properties.latest_revision_name if app.properties else None
+        if not revision:
+            return None
+        revisions = self._aca_client().container_apps_revisions
+        try:
+            return self._arm(f"get revision {revision}", lambda: revisions.get_revision(
+                self.options.resource_group, app.name, revision))
+        except AzureError:
+            return None
 
     def _get_group(self, name: str) -> Any:
         groups = self._aci_client().container_groups
@@ -350,14 +339,9 @@ class AzureBackend(Backend):
         pending = []
         for handle in handles:
             name, kind = handle.instance_id, handle.private.get("kind", KIND_ACI)
-            starting = self._start_lock if kind == KIND_ACA else contextlib.nullcontext()
-            with starting, self._lock:  # a job being started is stopped once it has started
+            with self._lock:
                 self._creates.pop(name, None)
-                execution: str | None = (self._executions.pop(name, None)
-                                         or handle.private.get("execution"))
-                if kind == KIND_ACA:
-                    self._stopping.add(name)
-            poller = self._delete(kind, name, execution)
+            poller = self._delete(kind, name)
             if poller is not None:
                 pending.append((name, poller))
         deadline = time.monotonic() + DELETE_TIMEOUT_S
@@ -369,20 +353,17 @@ class AzureBackend(Backend):
             except AzureError as exc:
                 log.warning("%s", explain(exc, f"deleting {name}"))
 
-    def _delete(self, kind: str, name: str, execution: str | None) -> LROPoller[Any] | None:
-        """Start deleting a group or job; None when it is already gone. Never raises."""
+    def _delete(self, kind: str, name: str) -> LROPoller[Any] | None:
+        """Start deleting a group or learner app; None when it is already gone. Never raises."""
         rg = self.options.resource_group
         try:
             if kind == KIND_ACA:
-                client = self._aca_client()
-                if execution:
-                    with contextlib.suppress(ResourceNotFoundError):
-                        self._arm(f"stop execution {execution}", lambda: (
-                            client.jobs.begin_stop_execution(rg, name, execution).result()))
+                apps = self._aca_client().container_apps
                 poller: LROPoller[Any] = self._arm(
-                    f"delete job {name}", lambda: client.jobs.begin_delete(rg, name))
+                    f"delete app {name}", lambda: apps.begin_delete(rg, name))
             else:
                 groups = self._aci_client().container_groups
+                self.delete_pacer.acquire()
                 poller = self._arm(f"delete group {name}",
                                    lambda: groups.begin_delete(rg, name))
         except ResourceNotFoundError:
@@ -403,10 +384,10 @@ class AzureBackend(Backend):
             found += [h for g in groups
                       if (h := self._found(g.name, g.tags or {}, KIND_ACI, run_id))]
             if self.options.learner_kind == KIND_ACA:
-                jobs = self._arm("list jobs", lambda: list(
-                    self._aca_client().jobs.list_by_resource_group(rg)))
-                found += [h for j in jobs
-                          if (h := self._found(j.name, j.tags or {}, KIND_ACA, run_id))]
+                apps = self._arm("list apps", lambda: list(
+                    self._aca_client().container_apps.list_by_resource_group(rg)))
+                found += [h for a in apps
+                          if (h := self._found(a.name, a.tags or {}, KIND_ACA, run_id))]
         except AzureError as exc:
             raise BackendError(explain(exc, "listing the run's container groups")) from None
         return found
@@ -415,8 +396,9 @@ class AzureBackend(Backend):
     def _found(name: str, tag_map: dict[str, str], kind: str,
                run_id: str | None) -> Handle | None:
         run = tag_map.get(aci.TAG_RUN)
-        if run is None or (run_id is not None and run != run_id):
+        if run is None or (run_id is not None and run != aci.tag_value(run_id)):
             return None
+        run = run_id or run          # a run id past 256 characters is tagged cut and hashed
         return Handle(name, run, tag_map.get(aci.TAG_ROLE, "actor"),
                       aci.resources_from_tags(tag_map),
                       aci.number_tag(tag_map, aci.TAG_REQUESTED) or 0.0,
@@ -434,6 +416,23 @@ class AzureBackend(Backend):
                 out[key] = (float(usage.current_value or 0), float(usage.limit or 0))
         return out
 
+    def billed_resources(self, resources: Resources) -> Resources:
+        """ACI bills the size it runs a group at: CPU and memory to 0.1 (aci.aci_size), so
+        1.33 vCPU is billed as 1.4 with sizing = round_up. A GPU learner on Container Apps
+        is billed at the listed pair it runs at (aca.aca_size: the GPU profile's size). A
+        size that cannot run at all is returned as asked: placing it says why."""
+        if resources.gpus:
+            if self.options.learner_kind != KIND_ACA:
+                return resources
+            try:
+                return aca.aca_size(resources, self.options, round_up=True)[0]
+            except ConfigError:
+                return resources
+        try:
+            return aci.aci_size(resources, self.options, round_up=True)
+        except ConfigError:
+            return resources
+
     def max_instances(self, resources: Resources) -> int | None:
         groups_used, groups_limit = 0.0, float(self.options.max_container_groups)
         cores_used, cores_limit = 0.0, float(self.options.max_cores)
@@ -450,7 +449,8 @@ class AzureBackend(Backend):
             cores_used, limit = usage["StandardCores"]
             cores_limit = min(cores_limit, limit)
         by_groups = groups_limit - groups_used
-        by_cores = math.floor((cores_limit - cores_used) / max(resources.vcpus, 1e-9) + 1e-9)
+        vcpus = self.billed_resources(resources).vcpus
+        by_cores = math.floor((cores_limit - cores_used) / max(vcpus, 1e-9) + 1e-9)
         return max(0, int(min(by_groups, by_cores)))
 
     # ------------------------------------------------------------------ doctor

@@ -9,6 +9,8 @@ group, deleted afterwards); for a GPU learner, the Container Apps settings.
 from __future__ import annotations
 
 import contextlib
+import logging
+import re
 import time
 import uuid
 from typing import TYPE_CHECKING
@@ -16,9 +18,10 @@ from typing import TYPE_CHECKING
 from azure.core.exceptions import AzureError, ClientAuthenticationError
 
 from minions.backend import Check, InstanceState, LaunchSpec, Resources
-from minions.errors import ConfigError, MinionsError
+from minions.errors import MinionsError
 from minions_azure import aci
 from minions_azure.arm import ARM_SCOPE, make_credential
+from minions_azure.config import TARGET_FIELDS
 from minions_azure.errors import explain
 
 if TYPE_CHECKING:
@@ -32,21 +35,16 @@ def run_checks(backend: AzureBackend) -> list[Check]:
     options = backend.options
     prices = backend.price_sheet()
     checks = [Check("price sheet", True, f"{prices.name} (as of {prices.as_of})")]
-    try:
-        options.require_target()
-        options.require_image()
-    except ConfigError as exc:
-        return [*checks, Check("options", False, exc.problem + f" ({exc.field})", exc.fix)]
-    checks.append(Check("options", True, f"subscription {options.subscription_id}, group "
-                        f"{options.resource_group}, region {options.region}"))
-    try:
-        make_credential(options).get_token(ARM_SCOPE)
-        checks.append(Check("credentials", True, "got an ARM token"))
-    except (ClientAuthenticationError, ValueError) as exc:
-        first = (str(exc).strip().splitlines() or ["no detail"])[0][:300]
-        return [*checks, Check("credentials", False, first,
-                               "az login (or a managed identity, or AZURE_CLIENT_ID, "
-                               "AZURE_TENANT_ID and AZURE_CLIENT_SECRET)")]
+    missing = options.missing()
+    # every missing option at once, one line and one fix each (not the first one only)
+    checks += [Check(f"option {e.field.rsplit('.', 1)[-1]}", False, e.problem, e.fix)
+               for e in missing]
+    if not missing:
+        checks.append(Check("options", True, f"subscription {options.subscription_id}, "
+                            f"group {options.resource_group}, region {options.region}"))
+    checks.append(_credential_check(backend))
+    if not checks[-1].ok or any(e.field in TARGET_FIELDS for e in missing):
+        return checks          # every call to ARM would fail the same way
     client = backend._aci_client()
     try:
         groups = list(client.container_groups.list_by_resource_group(options.resource_group))
@@ -58,13 +56,45 @@ def run_checks(backend: AzureBackend) -> list[Check]:
                                f"az group create -n {options.resource_group} -l "
                                f"{options.region}, then deploy infra/azure/main.bicep")]
     checks.append(_quota_check(backend))
-    if options.doctor_probe:
+    if options.doctor_probe and options.image:
         checks.append(_image_check(backend))
-    if options.learner_kind == "containerapps":
-        checks.append(Check("GPU learner", True, f"Container Apps job on {options.gpu_type} "
-                            f"(profile {options.gpu_profile_name}), reached at "
-                            f"{options.learner_address}"))
+    if options.learner_kind == "containerapps" and options.containerapps_environment_id:
+        checks.append(Check("GPU learner", True, f"a Container App on {options.gpu_type} "
+                            f"(profile {options.gpu_profile_name}) with TCP ingress on port "
+                            f"{options.learner_exposed_port}, reached at its FQDN: the "
+                            "environment must have a custom VNet (TCP ingress needs one) and "
+                            "the driver must resolve and reach it (infra/azure/README.md, 7)"))
     return checks
+
+
+def _credential_check(backend: AzureBackend) -> Check:
+    """One line: a token, or why not (DefaultAzureCredential's own report is a page long,
+    and it logs it as a warning too: quieted here, summed up in the line)."""
+    options = backend.options
+    fix = ("az login (or a managed identity, or AZURE_CLIENT_ID, AZURE_TENANT_ID and "
+           "AZURE_CLIENT_SECRET of a service principal)")
+    quiet = logging.getLogger("azure.identity")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
+    try:
+        make_credential(options).get_token(ARM_SCOPE)
+        return Check("credentials", True, "got an ARM token")
+    except (ClientAuthenticationError, AzureError, ValueError, OSError) as exc:
+        return Check("credentials", False, _credential_summary(str(exc)), fix)
+    finally:
+        quiet.setLevel(level)
+
+
+def _credential_summary(text: str) -> str:
+    """DefaultAzureCredential's report in one line: how many sources it tried, and what the
+    Azure CLI said (the fix is `az login`)."""
+    tried = re.findall(r"^\s*(\w+Credential): (.*)$", text, re.MULTILINE)
+    if not tried:
+        first = (text.strip().splitlines() or ["no detail"])[0]
+        return first[:200]
+    cli = next((why for name, why in tried if name == "AzureCliCredential"), "")
+    cli_part = f"; Azure CLI: {cli.strip().rstrip('.')[:100]}" if cli else ""
+    return f"no Azure credential gave a token ({len(tried)} sources tried){cli_part}"
 
 
 def _quota_check(backend: AzureBackend) -> Check:

@@ -18,6 +18,9 @@ from minions.errors import LaunchError
 
 # ARM / ACI / ACA error codes -> (what happened, what to do).
 KNOWN: dict[str, tuple[str, str]] = {
+    # ACI answers both its quotas with this code; the vCPU one names 'StandardCores' in the
+    # message: "container group quota 'StandardCores' exceeded in region 'eastus'. Limit: '10',
+    # Usage: '10' Requested: '1'." (MicrosoftDocs/azure-docs issue 51738); see QUOTA_BY_MESSAGE
     "ContainerGroupQuotaReached": (
         "the region's container group quota is used up",
         "delete leftovers (minions gc --backend azure --all), lower --max-actors, or ask for "
@@ -82,6 +85,21 @@ KNOWN: dict[str, tuple[str, str]] = {
         "deploy infra/azure/main.bicep with gpuType set, or set backend.azure.gpu_profile_name"),
 }
 
+QUOTA_BY_MESSAGE = {"StandardCores": "StandardCoresQuotaExceeded"}
+"""A ContainerGroupQuotaReached whose message names this quota gets that entry's hint."""
+OPERATION_FAILED = "OperationFailed"
+"""What a failed long-running operation is called here when its status resource has no
+`error` (the ARM async-operations doc makes it optional: https://learn.microsoft.com/en-us/
+azure/azure-resource-manager/management/async-operations): the SDK then raises an
+HttpResponseError without a code, and the resource itself must say why."""
+KNOWN[OPERATION_FAILED] = (
+    "Azure's operation failed without saying why",
+    "read the resource's events (az container show / az containerapp revision list) for the "
+    "reason; a bad image or registry identity is the usual one")
+TEXT_HINTS = (("pull", "InaccessibleImage"), ("quota", "QuotaExceeded"),
+              ("capacity", "InsufficientCapacity"))
+"""Words in a resource's events, and the entry whose fix they call for."""
+
 CONNECTION_ERRORS = (ServiceRequestError, ServiceResponseError, ConnectionError, TimeoutError)
 
 
@@ -91,6 +109,8 @@ def error_code(exc: BaseException) -> str:
         code = getattr(error, "code", None)
         if code:
             return str(code)
+        if exc.status_code in (200, 201, 202):
+            return OPERATION_FAILED   # an error on a 2xx: a poll that said Failed, no more
         status = getattr(exc, "status_code", None)
         return f"HTTP {status}" if status else type(exc).__name__
     return type(exc).__name__
@@ -128,6 +148,9 @@ def explain(exc: BaseException, doing: str) -> str:
     code = error_code(exc)
     message = _service_message(exc)
     known = KNOWN.get(code)
+    for quota, entry in QUOTA_BY_MESSAGE.items():
+        if code == "ContainerGroupQuotaReached" and quota in message:
+            known = KNOWN[entry]
     if known:
         what, fix = known
         return f"{doing}: {what} ({code}: {message}). Fix: {fix}"
@@ -137,6 +160,16 @@ def explain(exc: BaseException, doing: str) -> str:
     if isinstance(exc, CONNECTION_ERRORS):
         return f"{doing}: could not reach Azure ({message}). Fix: check the network and endpoint"
     return f"{doing}: Azure answered {code} ({message})"
+
+
+def hint_from_text(text: str) -> str:
+    """The fix a resource's events call for ('Failed to pull image ...': the image's), or ''."""
+    lowered = text.lower()
+    for word, code in TEXT_HINTS:
+        if word in lowered:
+            what, fix = KNOWN[code]
+            return f" Likely: {what}. Fix: {fix}"
+    return ""
 
 
 def launch_error(exc: BaseException, doing: str) -> LaunchError:

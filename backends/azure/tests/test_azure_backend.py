@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import socket
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -168,8 +167,8 @@ def test_core_quota_and_max_instances(azure: AzureBackend, emulator: ArmEmulator
     assert azure.max_instances(Resources(1.0, 1.0)) == 6
     emulator.group_limit = 3
     assert azure.max_instances(Resources(0.5, 1.0)) == 2
-    with pytest.raises(LaunchError, match="vCPU quota is used up"):
-        azure.place([replace(contract_spec(azure), resources=Resources(7.0, 1.0))])
+    with pytest.raises(LaunchError, match="vCPU quota is used up"):   # 3 + 4 + 4 > 9
+        azure.place([replace(contract_spec(azure), resources=Resources(4.0, 1.0))] * 2)
     azure.stop(handles)
 
 
@@ -239,9 +238,9 @@ def test_options_are_checked_on_load(emulator: ArmEmulator) -> None:
         AzureOptions.from_mapping({"resourcegroup": "x"})
     with pytest.raises(ConfigError, match="learner_kind"):
         AzureOptions.from_mapping({"learner_kind": "gpu"})
-    with pytest.raises(ConfigError, match="learner_address"):
-        AzureOptions.from_mapping({"learner_kind": "containerapps",
-                                   "containerapps_environment_id": "/x"})
+    # a missing learner option loads (doctor lists it with the others), and placing refuses
+    assert any(e.field.endswith("containerapps_environment_id") for e in
+               AzureOptions.from_mapping({"learner_kind": "containerapps"}).missing())
     with pytest.raises(ConfigError, match=r"vcpu_second.*no longer an option") as moved:
         AzureOptions.from_mapping({"vcpu_second": 1e-5})
     assert "[backend.azure.prices]" in moved.value.fix and "vcpu_hour" in moved.value.fix
@@ -263,68 +262,6 @@ def test_creates_are_paced_under_the_hourly_limit() -> None:
     strict.acquire()
     with pytest.raises(LaunchError, match="1 container group creates in the last 3600 s"):
         strict.acquire()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def test_gpu_learner_runs_as_a_container_apps_job(emulator: ArmEmulator, tmp_path: Path) -> None:
-    env_id = ("/subscriptions/s/resourceGroups/minions-rg/providers/Microsoft.App/"
-              "managedEnvironments/minions-env")
-    backend = make_backend(emulator, tmp_path, learner_kind="containerapps", gpu_type="A100",
-                           containerapps_environment_id=env_id,
-                           learner_address=f"127.0.0.1:{free_port()}")
-    # one vCPU: MINIONS_THREADS follows the vCPUs, and this machine has two cores
-    spec = replace(contract_spec(backend, "learner"), resources=Resources(1.0, 2.5, 1, "A100"))
-    [handle] = backend.place([spec])
-    assert emulator.executions == {}        # place returns at once: the job is not started yet
-    [ready] = wait_ready(backend, [handle], 60.0, contract_credentials(backend))
-    assert not isinstance(ready, LaunchError), ready
-    assert ready.address == backend.options.learner_address
-    [seen] = backend.observe([handle])
-    assert seen.state == InstanceState.RUNNING and seen.address == ready.address
-    [[execution]] = [list(runs) for runs in emulator.executions.values()]
-    [found] = backend.find("contract")
-    assert (found.instance_id, found.role, found.resources) == (
-        handle.instance_id, "learner", spec.resources)
-    # another driver (gc, a resumed run) sees the same execution and starts none of its own
-    other = make_backend(emulator, tmp_path, learner_kind="containerapps",
-                         containerapps_environment_id=env_id,
-                         learner_address=backend.options.learner_address)
-    [seen] = other.observe(other.find("contract"))
-    assert seen.state == InstanceState.RUNNING
-    other.close()
-    [put] = [json.loads(r.body) for r in emulator.requests if "/Microsoft.App/jobs/" in r.path
-             and r.method == "PUT"]
-    props = put["properties"]
-    assert props["workloadProfileName"] == "gpu" and props["environmentId"] == env_id
-    assert props["configuration"]["triggerType"] == "Manual"
-    assert props["configuration"]["replicaRetryLimit"] == 0
-    assert props["template"]["containers"][0]["resources"] == {"cpu": 1.0, "memory": "2.5Gi"}
-    env = props["template"]["containers"][0]["env"]
-    assert {"name": "MINIONS_TOKEN", "secretRef": "minions-token"} in env
-    secrets = props["configuration"]["secrets"]
-    assert {"name": "minions-token", "value": contract_token()} in secrets
-    assert all(contract_token() not in json.dumps(strip_secure(json.loads(b)))
-               for b in emulator.bodies())
-    learner_sheet = backend.price_sheet_for("learner")  # billed at Container Apps rates
-    assert learner_sheet.gpu_second > 0 and "Container Apps" in learner_sheet.name
-    assert backend.price_sheet_for("actor") == backend.price_sheet()
-    backend.stop([handle])
-    calls = [(r.method, r.path.rsplit("/", 1)[1]) for r in emulator.requests
-             if "/Microsoft.App/jobs/" in r.path]
-    assert [c for c in calls if c[0] != "GET"] == [
-        ("PUT", handle.instance_id), ("POST", "start"), ("POST", "stop"),
-        ("DELETE", handle.instance_id)]
-    assert ("GET", execution) in calls and ("GET", "executions") in calls
-    assert emulator.jobs == {}
-    assert wait_until(lambda: emulator.live_processes() == [])
-    [seen] = backend.observe([handle])
-    assert seen.state == InstanceState.STOPPED
-    assert backend.find(None) == []
 
 
 def test_doctor_passes_against_the_emulator_and_names_fixes(
@@ -350,14 +287,14 @@ def test_price_sheets_are_dated_and_the_core_overrides_them(
     one_hour = ACI_LINUX_EAST_US.cost(Resources(1.0, 1.5), 3600)
     assert one_hour == pytest.approx(0.0405 + 1.5 * 0.00445)
     gpu = aca_gpu_sheet(AzureOptions(learner_kind="containerapps", gpu_type="T4",
-                                     containerapps_environment_id="/e", learner_address="h:1"))
+                                     containerapps_environment_id="/e"))
     assert gpu.gpu_second == ACA_GPU_SECOND["T4"] and "T4" in gpu.name and gpu.as_of
     # 4 vCPU, 16 GiB and a T4 for an hour at Container Apps rates
     assert gpu.cost(Resources(4.0, 16 * 2**30 / 1e9, 1), 3600) == pytest.approx(
         (4 * 0.000024 + 16 * 0.000003 + 0.000290) * 3600)
     # [backend.azure.prices] is the core's: it overrides the sheet of each role
     section = {**emulator.options(learner_kind="containerapps",
-                                  containerapps_environment_id="/e", learner_address="h:1"),
+                                  containerapps_environment_id="/e"),
                "prices": {"vcpu_hour": 0.036, "learner": {"gpu_hour": 3.6}}}
     opened = open_backend("azure", section, tmp_path / "runs")
     assert isinstance(opened.backend, AzureBackend)

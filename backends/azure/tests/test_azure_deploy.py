@@ -161,4 +161,5 @@ def test_doctor_command_against_the_emulator(emulator: ArmEmulator, tmp_path: Pa
     bare = subprocess.run([*CLI, "doctor", "--backend", "azure"], capture_output=True,
                           text=True, timeout=60, env=env, cwd=tmp_path)
     assert bare.returncode == 1
-    assert "FAIL options" in bare.stdout and "fix: set it in [backend.azure]" in bare.stdout
+    assert "FAIL option subscription_id" in bare.stdout
+    assert "fix: set it in [backend.azure]" in bare.stdout
