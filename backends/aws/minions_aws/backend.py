@@ -28,7 +28,6 @@ and both sweep secrets whose run has no task or whose expiry is past.
 from __future__ import annotations
 
 import contextlib
-import datetime as dt
 import json
 import logging
 import re
@@ -57,7 +56,7 @@ from minions_aws import tasks
 from minions_aws.api import THROTTLING_CODES, AwsApi, BotoCoreError, ClientError, error_code
 from minions_aws.config import FARGATE_SPOT_VCPU_QUOTA, FARGATE_VCPU_QUOTA, AwsOptions
 from minions_aws.fargate import fargate_size
-from minions_aws.secrets import SecretStore
+from minions_aws.secrets import SecretStore, epoch
 from minions_aws.taskdef import (
     CONTAINER,
     LOG_STREAM_PREFIX,
@@ -97,14 +96,6 @@ def failure_fix(reason: str) -> str:
         if word.lower() in reason.lower():
             return fix
     return "see the reason above"
-
-
-def _epoch(value: Any) -> float | None:
-    if isinstance(value, dt.datetime):
-        return value.timestamp()
-    if isinstance(value, int | float):
-        return float(value)
-    return None
 
 
 def _float(text: str | None) -> float | None:
@@ -574,7 +565,7 @@ class AwsBackend(Backend):
                 role=tasks.tag(task, "minions:role") or shape.role,
                 resources=Resources(shape.cpu_units / 1024, shape.memory_mib / 1024,
                                     shape.gpus),
-                requested_at=_epoch(task.get("createdAt")) or time.time(),
+                requested_at=epoch(task.get("createdAt")) or time.time(),
                 expires_at=_float(tasks.tag(task, "minions:expires-at")),
                 private={"task_arn": arn, "cluster": cluster,
                          "capacity": str(task.get("capacityProviderName") or "")}))

@@ -67,7 +67,8 @@ def _tags(secret: Mapping[str, Any]) -> dict[str, str]:
     return {str(t.get("Key")): str(t.get("Value")) for t in secret.get("Tags") or []}
 
 
-def _epoch(value: Any) -> float | None:
+def epoch(value: Any) -> float | None:
+    """An AWS timestamp (boto3 gives datetimes; some paths give numbers) as epoch seconds."""
     if isinstance(value, dt.datetime):
         return value.timestamp()
     if isinstance(value, int | float):
@@ -185,7 +186,7 @@ class SecretStore:
                 continue
             expiry = max(float(_tags(s).get(EXPIRES_TAG) or "inf") for s in found)
             expired = now > expiry + EXPIRY_SLACK_S
-            newest = max(_epoch(s.get("LastChangedDate")) or _epoch(s.get("CreatedDate"))
+            newest = max(epoch(s.get("LastChangedDate")) or epoch(s.get("CreatedDate"))
                          or now for s in found)
             old = run_id in stopped or now - newest > GRACE_S
             if expired or (old and not has_live_task(run_id)):
