@@ -236,29 +236,42 @@ class AzureBackend(Backend):
             return self._observe_app(handle)
         return self._observe_group(handle)
 
+    def _create_of(self, name: str, exists: bool) -> LROPoller[Any] | None:
+        """The create operation of `name` this backend still follows (forgotten once the
+        resource is gone)."""
+        with self._lock:
+            if not exists:
+                self._creates.pop(name, None)
+                return None
+            return self._creates.get(name)
+
+    def _check_create(self, name: str, poller: LROPoller[Any] | None,
+                      state: InstanceState) -> None:
+        """Raise LaunchError, with ARM's reason, when `name`'s create failed; forget the
+        operation once it has succeeded."""
+        if poller is None or not (poller.done() or state in GONE):
+            return
+        # ARM's operation has the reason of a failed create, in its error code
+        if self._provisioned(poller, name, FAILURE_WAIT_S if state in GONE else 0.0):
+            with self._lock:
+                self._creates.pop(name, None)
+
     def _observe_group(self, handle: Handle) -> Observation:
         name = handle.instance_id
         group = self._get_group(name)
-        with self._lock:
-            poller = self._creates.get(name)
-            if group is None:
-                self._creates.pop(name, None)
+        poller = self._create_of(name, exists=group is not None)
         if group is None:
             return Observation(InstanceState.STOPPED,
                                reason=f"container group {name} is gone (it was deleted)")
         state, why = aci.group_state(group)
-        if poller is not None and (poller.done() or state in GONE):
-            try:  # ARM's operation has the reason of a failed create, in its error code
-                done = self._provisioned(poller, name, FAILURE_WAIT_S if state in GONE else 0.0)
-            except LaunchError as exc:
-                if OPERATION_FAILED not in str(exc):
-                    return Observation(InstanceState.FAILED, reason=str(exc))
-                # the operation's status said Failed and no more: the group's events say why
-                return Observation(InstanceState.FAILED, reason=(
-                    f"{exc}; container group {name}: {why}{hint_from_text(why)}"))
-            if done:
-                with self._lock:
-                    self._creates.pop(name, None)
+        try:
+            self._check_create(name, poller, state)
+        except LaunchError as exc:
+            if OPERATION_FAILED not in str(exc):
+                return Observation(InstanceState.FAILED, reason=str(exc))
+            # the operation's status said Failed and no more: the group's events say why
+            return Observation(InstanceState.FAILED, reason=(
+                f"{exc}; container group {name}: {why}{hint_from_text(why)}"))
         if state == InstanceState.RUNNING:
             return Observation(state, aci.group_address(group))
         if state in GONE:
@@ -269,24 +282,17 @@ class AzureBackend(Backend):
     def _observe_app(self, handle: Handle) -> Observation:
         name = handle.instance_id
         app = self._get_app(name)
-        with self._lock:
-            poller = self._creates.get(name)
-            if app is None:
-                self._creates.pop(name, None)
+        poller = self._create_of(name, exists=app is not None)
         if app is None:
             return Observation(InstanceState.STOPPED,
                                reason=f"GPU learner app {name} is gone (it was deleted)")
         state, why = aca.app_state(app)
         if state == InstanceState.PENDING:   # is its revision failing, or just starting?
             state, why = aca.app_state(app, self._get_revision(app))
-        if poller is not None and (poller.done() or state in GONE):
-            try:  # ARM's operation has the reason of a failed create, in its error code
-                done = self._provisioned(poller, name, FAILURE_WAIT_S if state in GONE else 0.0)
-            except LaunchError as exc:
-                return Observation(InstanceState.FAILED, reason=f"{exc} (the app: {why})")
-            if done:
-                with self._lock:
-                    self._creates.pop(name, None)
+        try:
+            self._check_create(name, poller, state)
+        except LaunchError as exc:
+            return Observation(InstanceState.FAILED, reason=f"{exc} (the app: {why})")
         if state == InstanceState.RUNNING:
             return Observation(state, aca.app_address(app))
         fix = (" (if it stays so, check the GPU quota of the Container Apps environment and "
