@@ -17,12 +17,13 @@ simulator (fitted from --traces, default the shipped set) also plays every
 scheduler --sim-seeds times, so the table shows what it predicted beside
 what the real runs did.
 
-Plots (PNG, matplotlib): reward per round and actors per round per scheduler
-and seed (Fig. 5), in --out-dir with results.json.
+It writes results.json and table.txt to --out-dir first, then the plots
+(PNG, matplotlib): reward per round and actors per round per scheduler and
+seed (Fig. 5); a plot that fails exits 1 and keeps the results.
 
     .venv/bin/python bench/schedulers.py                          # CartPole, 3 seeds
-    .venv/bin/python bench/schedulers.py --model schedulers/CartPole-v1/best.pt
-    .venv/bin/python bench/schedulers.py --quick                  # a smoke test
+    .venv/bin/python bench/schedulers.py --model runs/schedulers/cp/best.pt
+    .venv/bin/python bench/schedulers.py --quick                  # a smoke test: 3-round runs
 
 Take numbers on a quiet machine: the actors are processes on this machine's
 CPUs, so a round's time depends on what else runs.
@@ -152,7 +153,7 @@ def main() -> int:
     p.add_argument("--max-actors", type=int, default=8)
     p.add_argument("--fixed-actors", type=int, default=4)
     p.add_argument("--budget", type=float, default=1.0)
-    p.add_argument("--max-rounds", type=int, default=60)
+    p.add_argument("--max-rounds", type=int, default=None, help="default 60 (quick 3)")
     p.add_argument("--launch-timeout-s", type=float, default=None,
                    help="lower it (with --call-timeout-s) for smaller budgets [default: deploy's]")
     p.add_argument("--call-timeout-s", type=float, default=None)
@@ -163,10 +164,13 @@ def main() -> int:
     p.add_argument("--eval-episodes", type=int, default=16)
     p.add_argument("--sim-seeds", type=int, default=200)
     p.add_argument("--out-dir", type=Path, default=Path("runs/bench/schedulers"))
-    p.add_argument("--quick", action="store_true", help="1 seed, 8 training episodes")
+    p.add_argument("--quick", action="store_true",
+                   help="1 seed, 8 training episodes, 3 rounds a run (the target is not "
+                        "reached): a smoke test")
     args = p.parse_args()
     if args.quick:
         args.seeds, args.train_episodes, args.eval_episodes, args.sim_seeds = 1, 8, 2, 10
+    args.max_rounds = args.max_rounds or (3 if args.quick else 60)
     note = busy_note()
     if note:
         print(note, flush=True)
@@ -224,20 +228,29 @@ def main() -> int:
             fmt(statistics.fmean(a for r in runs for a in r.actors), 1),
             fmt(pr["mean_actors"], 1),
             fmt(statistics.fmean(r.fixed_cluster_cost for r in runs) * 1000, 3)])
-    print()
-    print(table(
+    text = table(
         f"{args.env} to reward {env.target:g}: real runs on the local backend "
         f"(seeds {seeds[0]}..{seeds[-1]}, I_max {args.max_actors}, budget ${args.budget}), "
         f"simulator prediction over {args.sim_seeds} seeds; costs in milli-USD (ACI prices)",
         ["scheduler", "reached", "time (s)", "cost (m$)", "cost vs max", "time vs max",
          "sim time (s)", "sim cost (m$)", "actors", "sim actors", "fixed cluster (m$)"],
-        rows))
-    pngs = plot(results, args.out_dir, args.env)
-    print("plots: " + ", ".join(str(x) for x in pngs))
+        rows)
+    # the results first: a plot that fails (no matplotlib, no display) must not lose them
+    (args.out_dir / "table.txt").write_text(text + "\n")
     write_json(str(args.out_dir / "results.json"), {
         "machine": machine(), "note": note, "args": vars(args), "model": str(model),
         "results": {k: [r.__dict__ for r in v] for k, v in results.items()},
-        "predicted": predicted, "runs_root": str(runs_root)})
+        "predicted": predicted, "runs_root": str(runs_root), "table": text})
+    print()
+    print(text)
+    try:
+        pngs = plot(results, args.out_dir, args.env)
+    except Exception as exc:  # any plotting failure: the results are kept
+        print(f"plots not written ({type(exc).__name__}: {exc}); the results are in "
+              f"{args.out_dir / 'results.json'} and {args.out_dir / 'table.txt'}",
+              file=sys.stderr)
+        return 1
+    print("plots: " + ", ".join(str(x) for x in pngs))
     return 0
 
 

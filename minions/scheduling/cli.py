@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import re
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import click
 
-from minions.errors import MinionsError
+from minions.errors import ConfigError, MinionsError
 
 EPISODE_SOURCES = ("sim", "real")
+MODEL_FILES = ("best.pt", "last.pt", "curve.jsonl")
+"""What `scheduler train` writes to its folder (training.train)."""
+DEFAULT_ROOT = Path("runs") / "schedulers"
 
 
 @click.group()
@@ -42,7 +47,10 @@ def scheduler() -> None:
 @click.option("--init", "init_path", type=click.Path(path_type=Path), default=None,
               help="fine-tune this model (trained on another task) instead of starting fresh")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
-              help="folder for best.pt, last.pt and curve.jsonl [default: runs/schedulers/ENV]")
+              help="folder for best.pt, last.pt and curve.jsonl, refused if it holds them "
+                   "already (see --force) [default: runs/schedulers/SOURCE-ENV-TIME, new]")
+@click.option("--force", is_flag=True,
+              help="train into an --out folder that holds a model, overwriting its files")
 @click.option("--episodes-per-update", default=4, show_default=True,
               type=click.IntRange(min=1), help="episodes per PPO update")
 @click.option("--eval-episodes", default=16, show_default=True, type=click.IntRange(min=0),
@@ -55,8 +63,9 @@ def scheduler() -> None:
               help="real: folder of the episodes' run folders")
 def train(source: str, env_id: str, traces: Path | None, max_actors: int, max_rounds: int,
           budget: float, beta: float, cost_weight: float, init_path: Path | None,
-          out_dir: Path | None, episodes: int, episodes_per_update: int, eval_episodes: int,
-          seed: int, backend: str, config_file: Path | None, runs_root: str) -> None:
+          out_dir: Path | None, force: bool, episodes: int, episodes_per_update: int,
+          eval_episodes: int, seed: int, backend: str, config_file: Path | None,
+          runs_root: str) -> None:
     """Train the scheduler over episodes; keep best.pt and last.pt, write curve.jsonl.
 
     Fine-tune a model from another task with --init PATH --episodes 10.
@@ -67,8 +76,9 @@ def train(source: str, env_id: str, traces: Path | None, max_actors: int, max_ro
     from minions.scheduling import training
 
     console = Console(stderr=True)
-    out_dir = out_dir or Path("runs") / "schedulers" / env_id
     try:
+        out_dir = check_out_dir(out_dir, force) if out_dir else default_out_dir(source, env_id)
+        console.print(f"training into {out_dir}")
         agent, history = _agent(env_id, max_actors, beta, cost_weight, init_path, seed)
         episode_source: training.EpisodeSource
         if source == "sim":
@@ -96,6 +106,38 @@ def train(source: str, env_id: str, traces: Path | None, max_actors: int, max_ro
     click.echo(f"trained {report.episodes} episodes ({source}); best score "
                f"{report.best_score:.3f}: {report.best_path}; last: {report.last_path}; "
                f"curve: {report.curve_path}")
+
+
+def default_out_dir(source: str, env_id: str, root: Path = DEFAULT_ROOT,
+                    now: float | None = None) -> Path:
+    """A new folder per training, made here: root/SOURCE-ENV-YYYYmmdd-HHMMSS (-2, -3, ...
+    when taken), so sim and real training, or two of either (even at once), never write
+    over each other."""
+    env = re.sub(r"[^A-Za-z0-9._-]+", "_", env_id).strip("_") or "env"
+    base = f"{source}-{env}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(now))}"
+    root.mkdir(parents=True, exist_ok=True)
+    n = 1
+    while True:
+        path = root / (base if n == 1 else f"{base}-{n}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            n += 1
+
+
+def check_out_dir(out_dir: Path, force: bool) -> Path:
+    """`out_dir` when training may write to it: not a file, and holding no model unless
+    `force`; else ConfigError naming the folder and the fix."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError("--out", f"{out_dir} is a file, not a folder",
+                          "give --out a folder (a new one is made)")
+    held = [name for name in MODEL_FILES if (out_dir / name).exists()]
+    if held and not force:
+        raise ConfigError("--out", f"{out_dir} already holds a trained model "
+                          f"({', '.join(held)})", "give --out a new folder, or add --force "
+                          "to overwrite it")
+    return out_dir
 
 
 def _agent(env_id: str, max_actors: int, beta: float, cost_weight: float,
