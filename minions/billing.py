@@ -3,7 +3,8 @@
 Cost is computed from the backend's PriceSheet (rate, granularity, minimum)
 over the instance's whole life, so warm-pool idle time is billed exactly as
 a cloud would bill it. Each closed instance is appended to `ledger.jsonl`
-as one line; `total()` is the sum of those lines plus what open instances
+as one line, with each call's start and end (the timeline of `minions
+report`); `total()` is the sum of those lines plus what open instances
 have cost so far. Each launch is also appended to `ledger-open.jsonl`, so
 after a killed driver `recover` finds every instance that was never closed.
 """
@@ -31,6 +32,10 @@ class InstanceLife:
     calls: int = 0
     billed_seconds: float = 0.0
     cost: float = 0.0
+    busy: list[tuple[float, float]] = field(default_factory=list)
+    """Each call's (start, end), wall-clock seconds like `requested_at`: what the
+    report's instance timeline draws. A ledger line written before it was recorded
+    has no `busy` key (its lives come back with none)."""
 
     @property
     def life_seconds(self) -> float:
@@ -87,6 +92,7 @@ class Ledger:
                 for name in ("ready_at", "stopped_at", "busy_seconds", "billed_seconds", "cost"):
                     setattr(life, name, r.get(name))
                 life.calls = int(r.get("calls", 0))
+                life.busy = [(float(start), float(end)) for start, end in r.get("busy", [])]
                 self.lives[life.instance_id] = life
             unclosed = [r for r in launched if r["instance_id"] not in self.lives]
             for r in unclosed:
@@ -108,10 +114,13 @@ class Ledger:
             self.lives[instance_id].ready_at = at or time.time()
 
     def busy(self, instance_id: str, seconds: float) -> None:
+        """Count a call of `seconds` that has just ended (its interval ends now)."""
+        now = time.time()
         with self._lock:
             life = self.lives[instance_id]
             life.busy_seconds += seconds
             life.calls += 1
+            life.busy.append((now - seconds, now))
 
     def closed(self, instance_id: str, at: float | None = None) -> InstanceLife:
         with self._lock:
@@ -123,8 +132,10 @@ class Ledger:
             life.billed_seconds = sheet.billed_seconds(life.life_seconds)
             life.cost = sheet.rate(life.resources) * life.billed_seconds
             if self.path is not None:
-                jsonl.append(self.path, asdict(life) | {"idle_seconds": life.idle_seconds,
-                                                   "life_seconds": life.life_seconds})
+                jsonl.append(self.path, asdict(life) | {
+                    "idle_seconds": life.idle_seconds, "life_seconds": life.life_seconds,
+                    # milliseconds: enough for a timeline, and a long life's line stays short
+                    "busy": [[round(start, 3), round(end, 3)] for start, end in life.busy]})
             return life
 
     def cost_of(self, life: InstanceLife) -> float:

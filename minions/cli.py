@@ -6,6 +6,7 @@ import dataclasses
 import logging
 import signal
 import sys
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,8 @@ from minions.config import (
     load_config,
 )
 from minions.errors import ConfigError, MinionsError
+from minions.policy_cli import eval_command, export_command
+from minions.results.cli import report, runs
 from minions.scheduling.cli import scheduler
 from minions.scheduling.options import BUILTIN_OPTIONS
 
@@ -91,6 +94,11 @@ def _split(kwargs: dict[str, Any], cls: type | str) -> dict[str, Any]:
     return {k[len(prefix):]: v for k, v in kwargs.items() if k.startswith(prefix) and v is not None}
 
 
+def _backend_flag(backend: str | None) -> dict[str, str]:
+    """--backend of doctor and gc over the --config file's [run] backend (then local)."""
+    return {} if backend is None else {"backend": backend}
+
+
 def _fail(exc: MinionsError) -> None:
     click.secho(f"error: {exc}", fg="red", err=True)
     sys.exit(2)
@@ -124,7 +132,8 @@ def deploy(config_file: Path | None, resume_dir: Path | None,
            scheduler_option: tuple[str, ...], **kwargs: Any) -> None:
     """Train a policy: actors sample, a learner updates, round after round.
 
-    Exit code 0 only when the target reward is reached.
+    Exit code: 0 target reached, 1 stopped before it (round limit or budget), 2 bad
+    input, 3 an unexpected error, 130 interrupted.
     """
     trainer = None
     try:
@@ -156,6 +165,12 @@ def deploy(config_file: Path | None, resume_dir: Path | None,
         _interrupted(trainer)
     except MinionsError as exc:
         _fail(exc)
+    except Exception:  # a bug, not a stop: its own exit code, never 1 (stopped short)
+        traceback.print_exc()
+        click.secho("error: minions failed unexpectedly (traceback above; please report it). "
+                    "The run's instances were stopped on the way out; `minions gc` finds any "
+                    "that were not", fg="red", err=True)
+        sys.exit(3)
     print_summary(summary)
     sys.exit(0 if summary.target_reached else 1)
 
@@ -188,10 +203,11 @@ def backends() -> None:
 
 
 @main.command()
-@click.option("--backend", default="local", show_default=True, help="backend to check")
+@click.option("--backend", default=None, help="backend to check [default: the --config "
+                                               "file's [run] backend, or local]")
 @click.option("--config", "config_file", type=click.Path(path_type=Path), default=None,
               help="TOML file whose [backend.NAME] table configures the backend")
-def doctor(backend: str, config_file: Path | None) -> None:
+def doctor(backend: str | None, config_file: Path | None) -> None:
     """Check that a run can start on a backend: credentials, resources, quotas, image.
 
     Exit code 0 only when every check passes; each failure says what to fix.
@@ -199,8 +215,9 @@ def doctor(backend: str, config_file: Path | None) -> None:
     try:
         from minions.backend_tables import open_backend
 
-        config = load_config(config_file, {"backend": backend}, {})
-        be = open_backend(backend, config.backend_options, Path(config.run.runs_root)).backend
+        config = load_config(config_file, _backend_flag(backend), {})
+        be = open_backend(config.run.backend, config.backend_options,
+                          Path(config.run.runs_root)).backend
         try:
             checks = be.doctor()
         finally:
@@ -218,7 +235,8 @@ def doctor(backend: str, config_file: Path | None) -> None:
 
 
 @main.command()
-@click.option("--backend", default="local", show_default=True, help="backend to sweep")
+@click.option("--backend", default=None, help="backend to sweep [default: the --config "
+                                               "file's [run] backend, or local]")
 @click.option("--config", "config_file", type=click.Path(path_type=Path), default=None,
               help="TOML file whose [backend.NAME] table configures the backend")
 @click.option("--run", "run_id", default=None, help="only this run's instances")
@@ -226,7 +244,7 @@ def doctor(backend: str, config_file: Path | None) -> None:
 @click.option("--runs-root", default=None, help="folder of run folders [default: the config's, "
                                                 "or runs]")
 @click.option("--dry-run", is_flag=True, help="list what would be removed")
-def gc(backend: str, config_file: Path | None, run_id: str | None, all_runs: bool,
+def gc(backend: str | None, config_file: Path | None, run_id: str | None, all_runs: bool,
        runs_root: str | None, dry_run: bool) -> None:
     """Find and remove leftover instances (after a crash, or any time)."""
     from minions.backend_tables import open_backend
@@ -234,9 +252,9 @@ def gc(backend: str, config_file: Path | None, run_id: str | None, all_runs: boo
     if not run_id and not all_runs:
         _fail(MinionsError("say which instances: --run RUN_ID, or --all for every run"))
     try:
-        config = load_config(config_file, {"backend": backend}, {})
+        config = load_config(config_file, _backend_flag(backend), {})
         root = Path(runs_root or config.run.runs_root)
-        be = open_backend(backend, config.backend_options, root).backend
+        be = open_backend(config.run.backend, config.backend_options, root).backend
         leftovers = be.find(run_id)
         states = be.observe(leftovers) if leftovers else []
         for handle, seen in zip(leftovers, states, strict=True):
@@ -251,6 +269,10 @@ def gc(backend: str, config_file: Path | None, run_id: str | None, all_runs: boo
 
 
 main.add_command(scheduler)
+main.add_command(eval_command)
+main.add_command(export_command)
+main.add_command(report)
+main.add_command(runs)
 
 
 if __name__ == "__main__":

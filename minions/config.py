@@ -223,6 +223,14 @@ class RunConfig:
                            "(always on for backends whose functions have public addresses)")
     checkpoint_every: int = opt(1, "write a checkpoint every N rounds", positive)
     progress: bool = opt(True, "show the live progress display")
+    tensorboard: bool = opt(True, "write TensorBoard scalars per round to RUN_DIR/tb "
+                                  "(`tensorboard --logdir runs`)")
+    eval_every: int = opt(0, "every N rounds, play eval_episodes deterministic episodes in "
+                             "the driver and log their mean (0: never)", non_negative)
+    eval_episodes: int = opt(10, "episodes of each evaluation during training", positive)
+    stop_on: str = opt("train", "what the target is judged on: train (the round's mean "
+                                "episode reward) or eval (the last evaluation's mean, as "
+                                "SB3's EvalCallback; needs eval_every)", one_of("train", "eval"))
 
 
 @dataclass
@@ -437,6 +445,16 @@ def run_config_record(config: Config, run_id: str) -> dict[str, Any]:
             "scheduler": {config.run.scheduler: config.scheduler_options}}
 
 
+def _check_run(run: RunConfig) -> None:
+    """The [run] checks that involve more than one field."""
+    if run.actors > run.max_actors and run.scheduler in ("fixed", "increase", "decrease"):
+        raise ConfigError("run.actors", f"{run.actors} is more than run.max_actors "
+                          f"({run.max_actors})", "raise --max-actors or lower --actors")
+    if run.stop_on == "eval" and run.eval_every == 0:
+        raise ConfigError("run.stop_on", "is eval, but no round evaluates (eval_every is 0)",
+                          "give --eval-every N (e.g. 1), or --stop-on train")
+
+
 def load_run_config(run_dir: Path, run_overrides: Mapping[str, Any] | None = None
                     ) -> tuple[Config, str]:
     """The Config and run id a run was started with (for `--resume`), checked again.
@@ -456,6 +474,7 @@ def load_run_config(run_dir: Path, run_overrides: Mapping[str, Any] | None = Non
     recorded = _pop_legacy(run_values) if version == 1 else {}
     flags = _pop_legacy(overrides)
     run = build(RunConfig, {**run_values, **overrides}, "run")
+    _check_run(run)
     workload = build(WorkloadConfig, data["workload"], "workload")
     tables = data.get("scheduler", {}) if version >= 2 else {}
     scheduler = _scheduler_table(run.scheduler, tables.get(run.scheduler, {}), recorded, flags)
@@ -495,9 +514,7 @@ def load_config(
     workload_values = {**PRESETS[run.preset], **data.get("workload", {}),
                        **(workload_overrides or {})}
     workload = build(WorkloadConfig, workload_values, "workload")
-    if run.actors > run.max_actors and run.scheduler in ("fixed", "increase", "decrease"):
-        raise ConfigError("run.actors", f"{run.actors} is more than run.max_actors "
-                          f"({run.max_actors})", "raise --max-actors or lower --actors")
+    _check_run(run)
     backend_tables = data.get("backend", {})
     options = backend_tables.get(run.backend, {})
     if not isinstance(options, dict):

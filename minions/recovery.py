@@ -58,6 +58,8 @@ class TrainingState:
     obs_rms: RunningMeanStd
     ret_rms: RunningMeanStd
     rewards: list[float] = field(default_factory=list)
+    eval_rewards: list[float] = field(default_factory=list)
+    """The mean return of each evaluation during training (`eval_every`), in order."""
     scheduler: dict[str, Any] = field(default_factory=dict)
     elapsed: float = 0.0
     """Wall seconds the run had trained before this checkpoint (over all resumes)."""
@@ -82,7 +84,7 @@ def save_checkpoint(run_dir: Path, run_id: str, workload_json: str, s: TrainingS
         "ret_rms": {"mean": float(s.ret_rms.mean), "var": float(s.ret_rms.var),
                     "count": s.ret_rms.count},
         "round_state": asdict(s.round_state), "rewards": list(s.rewards),
-        "scheduler": s.scheduler, "elapsed": s.elapsed,
+        "eval_rewards": list(s.eval_rewards), "scheduler": s.scheduler, "elapsed": s.elapsed,
     }, run_dir / CHECKPOINT)
 
 
@@ -115,6 +117,7 @@ def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
         weights=_arrays(data["weights"]), optimizer=_arrays(data["optimizer"]),
         kl_coef=float(data["kl_coef"]), round_state=RoundState(**data["round_state"]),
         obs_rms=obs_rms, ret_rms=ret_rms, rewards=[float(r) for r in data["rewards"]],
+        eval_rewards=[float(r) for r in data.get("eval_rewards", [])],  # older ones: none
         scheduler=dict(data["scheduler"]), elapsed=float(data["elapsed"]),
     )
 

@@ -50,7 +50,10 @@ class RunDisplay:
             self.progress.console.print(
                 f"round {m.round:3d}  reward {_reward(m.reward_mean):>6}  actors {m.actors:2d}  "
                 f"steps {m.total_env_steps:>8d}  {m.round_time:5.2f} s  ${m.total_cost:.5f}  "
-                f"{m.elapsed:6.1f} s", highlight=False)
+                f"{m.elapsed:6.1f} s"
+                + ("" if m.eval_reward_mean is None else
+                   f"  eval {m.eval_reward_mean:.1f} ± {m.eval_reward_std or 0:.1f}"),
+                highlight=False)
 
 
 def print_summary(summary: RunSummary, console: Console | None = None) -> None:
@@ -64,6 +67,10 @@ def print_summary(summary: RunSummary, console: Console | None = None) -> None:
         ("target reached", f"{outcome} (target {_reward(summary.target)}, "
                            f"final {_reward(summary.final_reward)}, "
                            f"best {_reward(summary.best_reward)})"),
+        *([("evaluation", f"final {_reward(summary.final_eval_reward)}, best "
+                          f"{_reward(summary.best_eval_reward)} (deterministic, during "
+                          f"training; the target is judged on {summary.stop_on})")]
+          if summary.final_eval_reward is not None else []),
         ("rounds", str(summary.rounds)),
         ("env steps", f"{summary.env_steps:,}"),
         ("wall time", f"{summary.wall_seconds:.1f} s"),

@@ -11,6 +11,7 @@ the target reward, the budget or the round limit.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -47,6 +48,7 @@ from minions.recovery import (
 from minions.runtime.settings import RuntimeSettings
 from minions.scheduling import RoundState, Scheduler, load_scheduler
 from minions.serde import content_hash, state_hash
+from minions.tensorboard_log import TensorBoardLog
 from minions.tls import make_run_certificate
 from minions.workload.envs import describe, env_access
 from minions.workload.normalize import RunningMeanStd, discounted_returns
@@ -61,6 +63,8 @@ T = TypeVar("T")
 STOP_TARGET, STOP_BUDGET, STOP_ROUNDS, STOP_INTERRUPTED = (
     "target reached", "budget", "round limit", "interrupted")
 SEED_STRIDE_ROUND, SEED_STRIDE_ACTOR = 65_537, 4096
+EVAL_SEED_OFFSET = 10_000_019
+"""Evaluation episodes are seeded run.seed + this + i: never a training rollout's seed."""
 
 
 class StragglerCancelled(MinionsError):
@@ -108,6 +112,12 @@ class RoundMetrics:
     """Actors cancelled at the round deadline once the quorum had finished (billed, unused)."""
     interruptions: int = 0
     """Failed calls whose instance the platform interrupted (Spot), survived by a retry."""
+    eval_reward_mean: float | None = None
+    """Mean return of the deterministic evaluation after this round (None: none ran)."""
+    eval_reward_std: float | None = None
+    eval_episodes: int = 0
+    eval_time: float = 0.0
+    """Seconds the driver spent evaluating after the round (the instances idle meanwhile)."""
 
 
 @dataclass
@@ -249,6 +259,11 @@ class RunSummary:
     """Spot interruptions survived (their work retried on other instances)."""
     max_actors: int = 0
     """I_max the run used: the config's, cut by the backend's quota."""
+    stop_on: str = "train"
+    """What `target_reached` was judged on: the rounds' rewards, or the evaluations'."""
+    final_eval_reward: float | None = None
+    best_eval_reward: float | None = None
+    """The last and best mean return of the evaluations during training (eval_every)."""
 
 
 @dataclass
@@ -478,6 +493,7 @@ class Trainer:
                        else opened.stop_reason if exc is None else f"error: {exc}")
         wall = time.monotonic() - opened.start
         rewards = s.rewards if s is not None else []
+        evals = s.eval_rewards if s is not None else []
         self.summary = RunSummary(
             run_id=self.run_id, run_dir=str(self.run_dir), stop_reason=stop_reason,
             target=self.target, target_reached=stop_reason == STOP_TARGET,
@@ -488,7 +504,9 @@ class Trainer:
             price_sheet=self._price_sheet_name(ledger),
             fixed_cluster_cost=self._cluster_rate(ledger) * wall,
             ledger=ledger.summary() if ledger else {}, interruptions=self.interruptions,
-            max_actors=self.max_actors,
+            max_actors=self.max_actors, stop_on=run.stop_on,
+            final_eval_reward=evals[-1] if evals else None,
+            best_eval_reward=max(evals) if evals else None,
         )
         if opened.run_dir and not (self.resuming and s is None):  # keep the earlier one
             rundir.write_private(self.run_dir / "summary.json",
@@ -510,7 +528,15 @@ class Trainer:
                 + ledger.sheet("learner").rate(self.learner_billed))
 
     def _train(self, pool: WarmPool, ledger: Ledger, s: TrainingState, start: float) -> str:
-        """The round loop, from the round after `s`; returns why it stopped."""
+        """The round loop, from the round after `s`, with the TensorBoard log open
+        around it (unless turned off); returns why it stopped."""
+        if not self.config.run.tensorboard:
+            return self._rounds(pool, ledger, s, start, None)
+        with TensorBoardLog(self.run_dir, s.env_steps if self.resuming else None) as tb:
+            return self._rounds(pool, ledger, s, start, tb)
+
+    def _rounds(self, pool: WarmPool, ledger: Ledger, s: TrainingState, start: float,
+                tb: TensorBoardLog | None) -> str:
         run = self.config.run
         metrics_path = self.run_dir / "metrics.jsonl"
         for k in range(s.round + 1, run.max_rounds + 1):
@@ -536,15 +562,35 @@ class Trainer:
                 m.kl, m.learner_time, m.actor_time_mean, m.round_time, m.budget_left,
                 self.max_actors)
             s.scheduler = self.scheduler.state_dict()
+            if run.eval_every and k % run.eval_every == 0:
+                m = self._evaluate(m, s)
             jsonl.append(metrics_path, asdict(m))
+            if tb is not None:
+                tb.round(m)
             if k % run.checkpoint_every == 0:
                 save_checkpoint(self.run_dir, self.run_id, self.config.workload.to_json(), s)
             if self.on_round:
                 self.on_round(m)
-            if self.target is not None and m.reward_mean is not None \
-                    and m.reward_mean >= self.target:
+            judged = m.eval_reward_mean if run.stop_on == "eval" else m.reward_mean
+            if self.target is not None and judged is not None and judged >= self.target:
                 return STOP_TARGET
         return STOP_ROUNDS
+
+    def _evaluate(self, m: RoundMetrics, s: TrainingState) -> RoundMetrics:
+        """Play `eval_episodes` deterministic episodes with the policy the next round
+        starts from (its statistics included), in the driver; the same seeds every
+        time, so the curve compares policies, not episodes."""
+        from minions.evaluation import evaluate
+        from minions.inference import Policy
+
+        run = self.config.run
+        started = time.perf_counter()
+        policy = Policy.from_weights(self.config.workload, self.space, s.weights)
+        result = evaluate(policy, episodes=run.eval_episodes, seed=run.seed + EVAL_SEED_OFFSET)
+        s.eval_rewards.append(result.mean)
+        return dataclasses.replace(m, eval_reward_mean=result.mean, eval_reward_std=result.std,
+                                   eval_episodes=len(result.returns),
+                                   eval_time=time.perf_counter() - started)
 
     def _round(
         self, k: int, actors: int, pool: WarmPool, ledger: Ledger, weights: Arrays,

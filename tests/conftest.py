@@ -51,3 +51,20 @@ def runtime(local_backend: LocalBackend) -> Iterator[Ready]:
     [ready] = start(local_backend, [contract_spec(local_backend, role="any")])
     yield ready
     local_backend.stop([ready.handle])
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished 3-round CartPole run on the local backend (real processes), shared by
+    the tests that read a run folder (report, eval, export, runs). Read it, never write:
+    copy it first (`shutil.copytree`) to change anything."""
+    from minions.config import load_config
+    from minions.trainer import Trainer
+
+    root = tmp_path_factory.mktemp("trained") / "runs"
+    config = load_config(None, {"backend": "local", "actors": 2, "max_rounds": 3,
+                                "target": 1e9, "runs_root": str(root), "run_name": "cp",
+                                "progress": False}, {"env_id": "CartPole-v1"})
+    summary = Trainer(config).run()
+    assert summary.rounds == 3, summary
+    return root / "cp"

@@ -107,6 +107,18 @@ def test_missing_backend_names_the_package_to_install(tmp_path: Path,
     assert "'minions.backends' entry-point group" in result.stderr
 
 
+def test_gc_and_doctor_use_the_config_files_backend(tmp_path: Path) -> None:
+    """`minions gc --config aws.toml --all` must sweep AWS, not the local default."""
+    (tmp_path / "cloud.toml").write_text('[run]\nbackend = "nosuch3"\n')
+    for command in (["gc", "--all"], ["doctor"]):
+        result = cli(*command, "--config", str(tmp_path / "cloud.toml"), cwd=tmp_path)
+        assert result.returncode == 2, command
+        assert "no backend named 'nosuch3' is installed" in result.stderr, command
+    flag = cli("gc", "--all", "--config", str(tmp_path / "cloud.toml"), "--backend", "local",
+               "--runs-root", str(tmp_path / "runs"), cwd=tmp_path)  # the flag wins
+    assert flag.returncode == 0, flag.stderr
+
+
 def test_install_hints_name_the_distributions_on_pypi() -> None:
     # a user who installed from PyPI has no checkout: the hint leads with the distribution
     root = Path(__file__).resolve().parents[1]

@@ -341,12 +341,15 @@ def is_atari(spec: gym.envs.registration.EnvSpec) -> bool:
     return isinstance(entry, str) and entry.startswith("ale_py")
 
 
-def make_env(env_id: str) -> gym.Env:
+def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
+    """The env `env_id` names; `render_mode` ("rgb_array" for videos) is passed to
+    gymnasium (for Atari, to the raw game under the preprocessing)."""
     spec = _resolve_spec(env_id)
+    kwargs: dict[str, Any] = {} if render_mode is None else {"render_mode": render_mode}
     try:
         if is_atari(spec):
-            return _make_atari(spec)
-        return gym.make(spec)
+            return _make_atari(spec, render_mode)
+        return gym.make(spec, **kwargs)
     except WorkloadError:
         raise
     except gym.error.Error as exc:
@@ -357,10 +360,10 @@ def make_env(env_id: str) -> gym.Env:
         ) from exc
 
 
-def _make_atari(spec: gym.envs.registration.EnvSpec) -> gym.Env:
+def _make_atari(spec: gym.envs.registration.EnvSpec, render_mode: str | None = None) -> gym.Env:
     # the preprocessing does the frame skip (with max-pooling of the last two
     # frames), so the emulator must step one frame at a time
-    env = gym.make(spec, frameskip=1)
+    env = gym.make(spec, frameskip=1, render_mode=render_mode)
     try:
         import cv2  # noqa: F401  (AtariPreprocessing resizes with OpenCV)
     except ImportError as exc:
