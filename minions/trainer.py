@@ -15,6 +15,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import secrets
 import threading
 import time
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 from tenacity import Retrying, retry_if_exception_type, stop_after_attempt
 
-from minions import jsonl, plugins, rundir
+from minions import driver_mark, jsonl, plugins, rundir
 from minions.backend import Backend, LaunchSpec, Resources
 from minions.backend_tables import FaultInjection, OpenedBackend, open_backend
 from minions.billing import Ledger
@@ -378,6 +379,12 @@ class Trainer:
     def _open_run_dir(self) -> None:
         """Create the run folder 0700 (or check a resumed one is the user's alone) and fail
         early if it is unwritable."""
+        driver = driver_mark.running(self.run_dir)
+        if driver is not None and driver != os.getpid():
+            raise RunDirectoryError(
+                f"run {self.run_id} is being driven by process {driver} right now; let it "
+                f"finish or stop it (kill {driver}: its instances are stopped on the way "
+                "out) before resuming it")
         if not self.resuming and (self.run_dir / "config.json").exists():
             raise RunDirectoryError(
                 f"{self.run_dir} already holds a run; continue it with `minions deploy --resume "
@@ -391,6 +398,7 @@ class Trainer:
             raise RunDirectoryError(
                 f"cannot write the run folder {self.run_dir}: {exc.strerror}; pass --runs-root "
                 "with a folder you can write") from exc
+        driver_mark.mark(self.run_dir)
         if not self.resuming:
             rundir.write_private(self.run_dir / "config.json", json.dumps(
                 run_config_record(self.config, self.run_id), indent=2, default=str))
@@ -511,6 +519,8 @@ class Trainer:
         if opened.run_dir and not (self.resuming and s is None):  # keep the earlier one
             rundir.write_private(self.run_dir / "summary.json",
                                  json.dumps(asdict(self.summary), indent=2))
+        if opened.run_dir:
+            driver_mark.clear(self.run_dir)
 
     def _price_sheet_name(self, ledger: Ledger | None) -> str:
         if ledger is None:

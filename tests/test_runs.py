@@ -6,9 +6,16 @@ import json
 import os
 from pathlib import Path
 
+import subprocess
+import sys
+
+import pytest
 from click.testing import CliRunner
 
+from minions import driver_mark
 from minions.cli import main
+from minions.errors import RunDirectoryError
+from minions.trainer import Trainer
 from tests.test_report import copy_run
 
 
@@ -61,3 +68,35 @@ def test_runs_says_when_there_are_none(tmp_path: Path) -> None:
     assert code == 0 and "no runs in" in out
     code, out = runs_table(tmp_path / "nowhere")
     assert code == 0 and "does not exist" in out
+
+
+def _driven_by(run: Path, proc: subprocess.Popen[bytes]) -> None:
+    """Make `proc` the run's recorded driver (as its own mark() would)."""
+    start = driver_mark._start_time(proc.pid)
+    (run / driver_mark.DRIVER_FILE).write_text(json.dumps({"pid": proc.pid,
+                                                           "start_time": start}))
+
+
+def test_a_run_with_a_live_driver_is_running_and_cannot_be_resumed(
+        trained_run: Path, tmp_path: Path) -> None:
+    root = tmp_path / "runs"
+    root.mkdir()
+    copy_run(trained_run, root / "live", run_id="live")
+    (root / "live" / "summary.json").unlink()
+    driver = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        _driven_by(root / "live", driver)
+        code, out = runs_table(root)
+        assert code == 0 and "running" in out and "killed" not in out, out
+        with pytest.raises(RunDirectoryError, match=f"driven by process {driver.pid}"):
+            Trainer.resume(root / "live").run()
+    finally:
+        driver.kill()
+        driver.wait()
+    code, out = runs_table(root)  # the same record, its process gone: killed
+    assert "killed, resumable" in out, out
+
+
+def test_a_finished_run_leaves_no_driver_record(trained_run: Path) -> None:
+    assert not (trained_run / driver_mark.DRIVER_FILE).exists()
+    assert driver_mark.running(trained_run) is None

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from minions import jsonl
+from minions import driver_mark, jsonl
 from minions.errors import RunDirectoryError
 
 CONFIG, METRICS, LEDGER, LEDGER_OPEN, SUMMARY, CHECKPOINT = (
@@ -223,11 +223,15 @@ def run_state(path: Path, summary: dict[str, Any] | None,
     after it, or when metrics.jsonl holds rounds beyond the summary's.
     """
     resume = f"resume with `minions deploy --resume {path}`"
+    driver = driver_mark.running(path)
+    if driver is not None:
+        return RunState("running", f"Running now (driver process {driver}); this report "
+                        "shows what the run has got to so far.", False, False)
     if summary is None:
         return RunState(
             "killed, resumable",
-            f"No {SUMMARY}: the driver was killed (or is still running); this report shows "
-            f"what the run got to. {resume[0].upper() + resume[1:]}.", True, False)
+            f"No {SUMMARY}: the driver was killed; this report shows what the run got to. "
+            f"{resume[0].upper() + resume[1:]}.", True, False)
     last_round = int(metrics[-1].get("round", 0)) if metrics else 0
     checkpoint, summary_file = path / CHECKPOINT, path / SUMMARY
     # a second's margin: coarse timestamps, or a copy that wrote the files out of order
@@ -237,7 +241,7 @@ def run_state(path: Path, summary: dict[str, Any] | None,
         return RunState(
             "killed, resumable",
             f"{SUMMARY} is older than the run's last round: the run was resumed and then "
-            f"killed (or is still running); this report shows what it got to. "
+            f"killed; this report shows what it got to. "
             f"{resume[0].upper() + resume[1:]}.", True, False)
     reason = str(summary.get("stop_reason", "?"))
     if reason == STOP_TARGET:
