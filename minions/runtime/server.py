@@ -16,10 +16,13 @@ from concurrent import futures
 from typing import NoReturn
 
 import grpc
+import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from minions import serde, wire
 from minions.errors import ConfigError, WireError, WorkloadError
+from minions.protocol import LearnResult, LearnTask
+from minions.runtime.cpus import CpuShare
 from minions.runtime.faults import FaultPlan
 from minions.runtime.functions import (
     ActorFunction,
@@ -74,6 +77,7 @@ class FunctionServicer(pb_grpc.FunctionServicer):
         self._actor = ActorFunction(settings.env_modules, settings.env_path,
                                     settings.max_envs, settings.max_call_steps)
         self._learner = LearnerFunction(settings.env_modules, settings.env_path, self.faults)
+        self._cpus = CpuShare()
 
     def _serves(self, role: str, context: grpc.ServicerContext) -> None:
         if self.settings.boot_token:
@@ -123,7 +127,7 @@ class FunctionServicer(pb_grpc.FunctionServicer):
             if fault == "crash":
                 os._exit(137)
             with self._lock:
-                result = self._learner.learn(task, received)
+                result = self._learn_on_free_cpus(task, received)
             self.faults.slow_down("learner", result.stats.learn_seconds)
             reply = serde.learn_reply_to_proto(result)
         except Exception as exc:
@@ -132,6 +136,20 @@ class FunctionServicer(pb_grpc.FunctionServicer):
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"reply of {reply.ByteSize()} bytes is over MINIONS_MAX_REPLY_BYTES")
         return reply
+
+    def _learn_on_free_cpus(self, task: LearnTask, received: float) -> LearnResult:
+        """The update on as many torch threads as the function's vCPUs, cut to the CPUs
+        other processes left free during the last update (minions.runtime.cpus)."""
+        threads = self._cpus.threads(self.settings.threads)
+        if threads != torch.get_num_threads():
+            log.info("learning on %d thread(s): %.1f of %d CPUs were busy with other "
+                     "processes", threads, self._cpus.others or 0.0, len(self._cpus.cpus))
+            set_threads(threads)
+        self._cpus.begin()
+        try:
+            return self._learner.learn(task, received)
+        finally:
+            self._cpus.end()
 
     def Shutdown(self, request: pb.ShutdownRequest, context: grpc.ServicerContext
                  ) -> pb.ShutdownReply:

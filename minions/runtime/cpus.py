@@ -1,0 +1,92 @@
+"""How many CPUs a learner really has free, so its torch threads fit them.
+
+A cloud function has its vCPUs to itself. A local one shares the machine,
+and a torch op split over more threads than there are free cores waits at
+every barrier for the thread that is not running: on this 2-core machine a
+CartPole-sized PPO update took 0.30 s on 2 threads, 0.46 s on 1, and 2.6 s
+on 2 threads with one core kept busy by another process (1 thread: 0.55 s).
+OMP_WAIT_POLICY=PASSIVE halves that loss but doubles the quiet time
+(0.65 s), so the fix is the thread count, not the waiting.
+
+`CpuShare` measures, over each learn call, how much CPU time other
+processes took on this process's allowed CPUs (/proc/stat's busy ticks
+less this process's own), and the next call runs on the CPUs that were
+free, at least one and at most the function's vCPUs. The window is the
+call itself, not the time before it: just before a learn call the run's
+own actors were sampling on every core, and that is not contention the
+update meets. The first call has no window yet, so it probes for
+PROBE_S first. A busy core beside a run then costs a learner one thread,
+in proportion, rather than a stall at every barrier.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+
+log = logging.getLogger("minions.runtime.cpus")
+
+PROBE_S = 0.05
+BUSY_FIELDS = (0, 1, 2, 5, 6, 7)
+"""user, nice, system, irq, softirq, steal of a /proc/stat cpu line (idle, iowait: free)."""
+TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def busy_ticks(cpus: set[int]) -> int | None:
+    """Busy clock ticks of `cpus` since boot, or None where /proc/stat cannot be read."""
+    try:
+        with open("/proc/stat") as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return None
+    total = 0
+    for line in lines:
+        name, _, rest = line.partition(" ")
+        if name.startswith("cpu") and name[3:].isdigit() and int(name[3:]) in cpus:
+            values = rest.split()
+            total += sum(int(values[i]) for i in BUSY_FIELDS if i < len(values))
+    return total
+
+
+def own_ticks() -> float:
+    """This process's user and system time (all its threads), in clock ticks."""
+    times = os.times()
+    return (times.user + times.system) * TICKS
+
+
+class CpuShare:
+    """The CPUs other processes left free during the last measured window."""
+
+    def __init__(self) -> None:
+        self.cpus = os.sched_getaffinity(0)
+        self.others: float | None = None
+        """CPUs' worth of time others used in the last window (None: none measured)."""
+        self._start: tuple[float, int, float] | None = None
+
+    def begin(self) -> None:
+        busy = busy_ticks(self.cpus)
+        self._start = None if busy is None else (time.monotonic(), busy, own_ticks())
+
+    def end(self) -> None:
+        """Close the window `begin` opened: set `others` from it."""
+        start, self._start = self._start, None
+        busy = busy_ticks(self.cpus)
+        if start is None or busy is None:
+            return
+        seconds = time.monotonic() - start[0]
+        if seconds < 0.02:  # too short for clock ticks to say anything
+            return
+        others = ((busy - start[1]) - (own_ticks() - start[2])) / TICKS / seconds
+        self.others = min(float(len(self.cpus)), max(0.0, others))
+
+    def threads(self, limit: int) -> int:
+        """`limit` (the function's vCPUs) cut to the CPUs free in the last window, rounded,
+        at least 1; the first time, after probing PROBE_S."""
+        if self.others is None:
+            self.begin()
+            time.sleep(PROBE_S)
+            self.end()
+        free = len(self.cpus) - (self.others or 0.0)
+        return max(1, min(limit, math.floor(free + 0.5)))

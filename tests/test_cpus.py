@@ -1,0 +1,73 @@
+"""The learner's torch threads fit the CPUs other processes leave free."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from minions.runtime.cpus import CpuShare
+
+SPIN = [sys.executable, "-c", "while True: pass"]
+
+
+@pytest.fixture
+def spinner() -> Iterator[subprocess.Popen[bytes]]:
+    """Another process keeping one core busy, as in the issue's measurement."""
+    proc = subprocess.Popen(SPIN)
+    time.sleep(0.3)
+    yield proc
+    proc.kill()
+    proc.wait()
+
+
+def _window(share: CpuShare, seconds: float, work: threading.Thread | None = None) -> float:
+    share.begin()
+    if work is not None:
+        work.start()
+    time.sleep(seconds)
+    if work is not None:
+        work.join()
+    share.end()
+    assert share.others is not None
+    return share.others
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to share one")
+def test_a_busy_core_costs_the_learner_a_thread(spinner: subprocess.Popen[bytes]) -> None:
+    share = CpuShare()
+    busy = _window(share, 0.6)
+    assert busy >= 0.7, busy  # the spinner's core
+    assert share.threads(len(share.cpus)) == len(share.cpus) - 1
+    assert share.threads(1) == 1  # never more than the function's vCPUs, never fewer than 1
+    spinner.kill()
+    spinner.wait()
+    quiet = _window(share, 0.6)
+    assert quiet <= busy - 0.6, (quiet, busy)
+
+
+def test_the_functions_own_work_is_not_contention() -> None:
+    """Its own threads are what it is measuring for: they must not count as others'."""
+    share = CpuShare()
+    baseline = _window(share, 0.5)
+
+    def spin() -> None:
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            pass
+
+    own = _window(share, 0.5, threading.Thread(target=spin))
+    assert own <= baseline + 0.3, (own, baseline)
+
+
+def test_the_first_call_probes_before_it_has_a_window() -> None:
+    share = CpuShare()
+    started = time.monotonic()
+    threads = share.threads(4)
+    assert share.others is not None and 1 <= threads <= min(4, len(share.cpus))
+    assert time.monotonic() - started < 0.5
