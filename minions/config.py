@@ -115,6 +115,14 @@ class WorkloadConfig:
     clip_rewards: bool = opt(False, "train on the sign of each reward (Atari); episode returns "
                                     "are reported raw")
     log_std_init: float = opt(0.0, "initial log std of the Gaussian policy (Box actions)")
+    anneal_lr: bool = opt(False, "decay the learning rate linearly from learning_rate in round 1 "
+                                 "toward 0 at run.max_rounds (CleanRL's anneal_lr)")
+
+    def learning_rate_at(self, round_k: int, max_rounds: int) -> float:
+        """The learning rate of round k's update (1-based) in a run of max_rounds."""
+        if not self.anneal_lr:
+            return self.learning_rate
+        return self.learning_rate * max(0.0, 1.0 - (round_k - 1) / max_rounds)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)

@@ -33,7 +33,8 @@ import torch
 from minions import jsonl, rundir
 from minions.backend import Backend
 from minions.billing import Ledger
-from minions.errors import RecoveryError, RunDirectoryError
+from minions.config import WorkloadConfig
+from minions.errors import ConfigError, RecoveryError, RunDirectoryError
 from minions.protocol import Arrays
 from minions.scheduling import RoundState
 from minions.workload.normalize import RunningMeanStd
@@ -102,7 +103,7 @@ def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
         raise RecoveryError(
             f"{path} is checkpoint format {found!r}, this minions reads format "
             f"{CHECKPOINT_FORMAT}; resume it with the minions version that wrote it")
-    if data["workload"] != workload_json:
+    if not _same_workload(data["workload"], workload_json):
         raise RecoveryError(f"{path} was written for another workload than {run_dir}/config.json")
     obs_rms = RunningMeanStd(tuple(data["obs_rms"]["mean"].shape))
     obs_rms.mean = data["obs_rms"]["mean"].numpy()
@@ -120,6 +121,16 @@ def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
         eval_rewards=[float(r) for r in data.get("eval_rewards", [])],  # older ones: none
         scheduler=dict(data["scheduler"]), elapsed=float(data["elapsed"]),
     )
+
+
+def _same_workload(saved: str, current: str) -> bool:
+    """The same WorkloadConfig, a field added since the checkpoint taking its default."""
+    if saved == current:
+        return True
+    try:
+        return WorkloadConfig.from_json(saved) == WorkloadConfig.from_json(current)
+    except ConfigError:
+        return False
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:

@@ -30,6 +30,7 @@ SCALARS: tuple[tuple[str, str], ...] = (
     ("train/env_steps", "env_steps"),
     ("eval/reward_mean", "eval_reward_mean"),
     ("eval/reward_std", "eval_reward_std"),
+    ("train/learning_rate", "learning_rate"),
     ("loss/learner", "learner_loss"),
     ("loss/kl", "kl"),
     ("loss/kl_coef", "kl_coef"),

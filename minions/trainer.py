@@ -119,6 +119,8 @@ class RoundMetrics:
     eval_episodes: int = 0
     eval_time: float = 0.0
     """Seconds the driver spent evaluating after the round (the instances idle meanwhile)."""
+    learning_rate: float = 0.0
+    """The learning rate of the round's update (annealed with `anneal_lr`)."""
 
 
 @dataclass
@@ -564,6 +566,7 @@ class Trainer:
             s.elapsed = time.monotonic() - start
             m = round_metrics(played, RunTotals(s.env_steps, total_cost - cost_before, total_cost,
                                                 run.budget - total_cost, s.elapsed))
+            m.learning_rate = self.config.workload.learning_rate_at(k, run.max_rounds)
             if m.reward_mean is not None:
                 s.rewards.append(m.reward_mean)
             s.round_state = RoundState(
@@ -670,6 +673,8 @@ class Trainer:
         run the PPO update on `batch` from the round's state, retrying a failed call on
         a new instance, and release it."""
         cfg, run = self.config.workload, self.config.run
+        if cfg.anneal_lr:  # the learner builds its Adam from the task's learning_rate
+            cfg = dataclasses.replace(cfg, learning_rate=cfg.learning_rate_at(k, run.max_rounds))
         task = LearnTask(cfg, state_hash(weights, optimizer_state), None, None, batch, kl_coef,
                          seed=run.seed * 1_000_003 + k)
         slots = self._acquire_all(pool, "learner", 1)

@@ -64,3 +64,23 @@ def test_importing_minions_imports_no_torch() -> None:
                           "print('torch' in sys.modules)"], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_anneal_lr_decays_the_learning_rate_over_max_rounds(tmp_path: Path) -> None:
+    summary = minions.deploy(**SHORT, env="CartPole-v1", max_rounds=4, target=1e9,
+                             anneal_lr=True, lr=0.004, runs_root=str(tmp_path / "runs"),
+                             run_name="anneal")
+    rows = jsonl.read(Path(summary.run_dir) / "metrics.jsonl")
+    assert [r["learning_rate"] for r in rows] == pytest.approx([0.004, 0.003, 0.002, 0.001])
+
+
+def test_a_checkpoint_from_before_a_new_workload_field_still_resumes() -> None:
+    from minions.config import WorkloadConfig
+    from minions.recovery import _same_workload
+
+    current = WorkloadConfig().to_json()
+    saved = json.loads(current)
+    del saved["anneal_lr"]  # written before the field existed: its default is meant
+    assert _same_workload(json.dumps(saved, sort_keys=True), current)
+    saved["learning_rate"] = 1.0
+    assert not _same_workload(json.dumps(saved, sort_keys=True), current)
