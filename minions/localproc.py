@@ -9,6 +9,13 @@ command line (`find_pid`, `process_matches`), check that a port is its own
 listening socket (`listens_on`), and signal its process group
 (`signal_group`: SIGTERM, then SIGKILL after a grace). `interrupts_deferred`
 holds a Ctrl-C back while a child is between its fork and its secrets.
+
+`ForkServer` is the fast path to the same process: a template that imported
+torch, gymnasium and gRPC once (`minions.runtime.forkserver`) forks each
+runtime on request, over a unix socket that carries its secrets and its
+log and port-pipe descriptors; the child is identified by its pid and that
+pid's start time (`process_is`), and by the command line it rewrites to a
+spawned runtime's.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import json
 import os
 import select
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -48,6 +56,17 @@ class Spawned:
     port_pipe: PortPipe
 
 
+def runtime_environment(environment: Mapping[str, str], host: str, instance_id: str,
+                        port_fd: int) -> dict[str, str]:
+    """A runtime's whole environment block: ours without any MINIONS_ variable, then
+    `environment` (the core's LaunchSpec.environment), then the platform's settings
+    (secrets on stdin, the port on `port_fd`)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MINIONS_")}
+    env.update(environment)
+    env.update(platform_environment(host, 0, instance_id, port_fd=port_fd, secrets_fd=0))
+    return env
+
+
 def spawn(python: str, instance_id: str, environment: Mapping[str, str],
           secrets: Mapping[str, str], out: IO[bytes], host: str = "127.0.0.1") -> Spawned:
     """Start `python -P -m minions.runtime` for `instance_id` in its own session (a
@@ -55,9 +74,7 @@ def spawn(python: str, instance_id: str, environment: Mapping[str, str],
     with `environment` (the core's LaunchSpec.environment) and the platform's
     listen settings; `secrets` are written to its stdin. Raises OSError."""
     port_read, port_write = os.pipe()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MINIONS_")}
-    env.update(environment)
-    env.update(platform_environment(host, 0, instance_id, port_fd=port_write, secrets_fd=0))
+    env = runtime_environment(environment, host, instance_id, port_write)
     try:
         proc = subprocess.Popen(
             [python, *RUNTIME_ARGV, instance_id], env=env, stdin=subprocess.PIPE,
@@ -134,6 +151,149 @@ def process_matches(pid: int, instance_id: str) -> bool:
     state = stat.rpartition(")")[2].split()[0]
     return state != "Z" and instance_id.encode() in cmdline
 
+
+
+def start_time(pid: int) -> int | None:
+    """When `pid` started (field 22 of /proc/PID/stat, clock ticks since boot); None
+    when there is no such process or it is a zombie."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return None
+    return None if fields[0] == "Z" else int(fields[19])
+
+
+def process_is(pid: int, started: object) -> bool:
+    """True when `pid` is live (not a zombie) and is the process that started at
+    `started` (its /proc start time): a pid reused by another process never matches."""
+    return isinstance(started, int) and start_time(pid) == started
+
+
+FORKSERVER_MODULE = "minions.runtime.forkserver"
+FORK_READY_TIMEOUT_S = 25.0
+"""Longest a place() waits for a template still importing before it spawns instead."""
+FORK_REPLY_TIMEOUT_S = 10.0
+"""Longest a fork request may take (a fork takes milliseconds)."""
+ENVIRON_ROOM = 32768
+"""Bytes of environment block a template starts with beyond its own, so each child
+can rewrite its /proc/PID/environ to its whole runtime environment."""
+
+
+@dataclass
+class Forked:
+    """A runtime a fork server just forked: its pid and start time, and its port pipe."""
+
+    pid: int
+    start_time: int | None
+    port_pipe: PortPipe
+
+
+class ForkServer:
+    """The driver's side of a template process (`python -P -m minions.runtime.forkserver`)
+    that forks runtimes on request. It is started with our environment less every
+    MINIONS_ variable, plus `extra` (the non-MINIONS_ variables of the specs it serves,
+    which may change what an import does) and one-thread OpenBLAS; it exits when this
+    process closes its socket or dies, and leaves its children running."""
+
+    def __init__(self, python: str, run_id: str, extra: Mapping[str, str],
+                 out: IO[bytes]) -> None:
+        self.extra = dict(extra)
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("MINIONS_")}
+        env.update(self.extra)
+        env["OPENBLAS_NUM_THREADS"] = "1"  # no BLAS thread pool in a process that forks
+        env["MINIONS_FORKSERVER_ROOM"] = "x" * ENVIRON_ROOM
+        try:
+            self.proc = subprocess.Popen(
+                [python, "-P", "-m", FORKSERVER_MODULE, "--control-fd", str(theirs.fileno()),
+                 "--driver-pid", str(os.getpid()), "--run", run_id, "--room", "x" * 128],
+                env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                start_new_session=True, close_fds=True, pass_fds=(theirs.fileno(),))
+        except OSError:
+            mine.close()
+            raise
+        finally:
+            theirs.close()
+        self.sock = mine
+        self.started = start_time(self.proc.pid)
+        self.ready: bool | None = None
+        self.error = ""
+        self._lock = threading.Lock()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def wait_ready(self, timeout_s: float = FORK_READY_TIMEOUT_S) -> bool:
+        """True once the template has imported everything and can fork safely; False
+        (and `error` says why) if it failed, exited or took longer than `timeout_s`."""
+        with self._lock:
+            if self.ready is None:
+                ready, _, _ = select.select([self.sock], [], [], timeout_s)
+                if not ready:
+                    self._fail(f"the fork server was not ready within {timeout_s:g} s")
+                else:
+                    hello = self._receive()
+                    self.ready = bool(hello.get("ready"))
+                    if not self.ready:
+                        self._fail(str(hello.get("error") or "the fork server exited"))
+            return bool(self.ready)
+
+    def _fail(self, error: str) -> None:
+        self.ready, self.error = False, error
+        self.close()
+
+    def _receive(self) -> dict[str, Any]:
+        try:
+            raw = self.sock.recv(1 << 16)
+            message = json.loads(raw) if raw else {}
+        except (OSError, ValueError):
+            message = {}
+        return message if isinstance(message, dict) else {}
+
+    def fork(self, instance_id: str, environment: Mapping[str, str],
+             secrets: Mapping[str, str], out: IO[bytes], host: str = "127.0.0.1") -> Forked:
+        """Have the template fork the runtime of `instance_id`, exactly as `spawn` would
+        start it (the same environment; secrets and descriptors over the socket, never
+        an environment block or a command line). Raises OSError when the template
+        cannot: the caller spawns instead."""
+        if not self.wait_ready():
+            raise OSError(self.error)
+        port_read, port_write = os.pipe()
+        request = {"instance_id": instance_id, "cwd": os.getcwd(),
+                   "environment": runtime_environment(environment, host, instance_id, -1),
+                   "secrets": dict(secrets)}
+        try:
+            with self._lock:
+                socket.send_fds(self.sock, [json.dumps(request).encode()],
+                                [port_write, out.fileno()])
+                ready, _, _ = select.select([self.sock], [], [], FORK_REPLY_TIMEOUT_S)
+                reply = self._receive() if ready else {"error": "no answer from the fork server"}
+        except OSError as exc:
+            reply = {"error": f"the fork server is gone ({exc})"}
+        finally:
+            os.close(port_write)  # the child holds it now: its exit is the pipe's EOF
+        pid = reply.get("pid")
+        if not isinstance(pid, int):
+            os.close(port_read)
+            self._fail(str(reply.get("error") or "the fork server exited"))
+            raise OSError(self.error)
+        started = reply.get("start_time")
+        return Forked(pid, started if isinstance(started, int) else None, PortPipe(port_read))
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Close our end (the template exits on it; its children do not) and reap it."""
+        with contextlib.suppress(OSError):
+            self.sock.close()
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            signal_group(self.proc.pid, signal.SIGKILL)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=timeout_s)
 
 
 def signal_group(pid: int, sig: signal.Signals) -> bool:

@@ -181,7 +181,8 @@ def test_cached_weights_skip_the_resend(runtime: Ready, token: str) -> None:
     second = client.sample(SampleTask(CFG, content_hash(w), None, 5, 2, 16), w)
     client.close()
     weight_bytes = sum(a.nbytes for a in w.values())
-    assert full_bytes > weight_bytes > client.last.bytes_sent
+    assert full_bytes > weight_bytes
+    assert full_bytes - client.last.bytes_sent > 0.8 * weight_bytes  # the weights stayed home
     # same seed, same weights: the warm instance returns the same rollout
     for key in first.rollout:
         np.testing.assert_array_equal(first.rollout[key], second.rollout[key])

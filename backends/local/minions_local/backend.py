@@ -1,7 +1,11 @@
 """The local backend: each instance is a runtime subprocess on 127.0.0.1.
 
-An instance is spawned by `minions.localproc` (its own process group, its
-secrets on stdin, its port back over a pipe). It is recorded under
+An instance is forked by the run's template process (`localproc.ForkServer`,
+`fork_server = true`, the default) or spawned (`localproc.spawn`): either way
+its own process group, its secrets on stdin, its port back over a pipe. A
+template is recorded under `<runs_root>/<run_id>/forkserver/<pid>.json` with its
+driver's pid and start time; it exits when its driver goes, and `find` stops
+one whose driver is gone. It is recorded under
 `<runs_root>/<run_id>/instances/<instance_id>.json` (0600, in the 0700 run
 folder) as its Handle, with its port once known, so `minions gc` and a
 resumed driver find it after the driver crashed; a recorded port is used
@@ -14,6 +18,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -39,13 +44,16 @@ from minions.backend import (
 from minions.errors import LaunchError, RunDirectoryError
 from minions.localproc import (
     SPAWN_GRACE_S,
+    ForkServer,
     PortPipe,
     find_pid,
     interrupts_deferred,
     listens_on,
+    process_is,
     process_matches,
     signal_group,
     spawn,
+    start_time,
 )
 from minions_local.config import ACI_LINUX_EAST_US, LocalOptions
 
@@ -76,6 +84,13 @@ class LocalBackend(Backend):
         self._ports: dict[str, int] = {}
         """Ports learned from the pipes (and recorded)."""
         self._pipes_lock = threading.Lock()
+        self._templates: dict[tuple[str, tuple[tuple[str, str], ...]], ForkServer | None] = {}
+        """Fork servers by run and the non-MINIONS_ variables of the specs (None: it
+        failed, so that run's instances are spawned)."""
+        self._templates_lock = threading.Lock()
+        if self.options.fork_server and context.run_id and context.run_dir:
+            with contextlib.suppress(OSError, RunDirectoryError):  # place() says why, later
+                self._template(context.run_id, ())  # a run's driver: start importing now
 
     # ------------------------------------------------------------------ paths
     def _run_dir(self, run_id: str) -> Path:
@@ -86,6 +101,62 @@ class LocalBackend(Backend):
 
     def _log_path(self, run_id: str, instance_id: str) -> Path:
         return self._run_dir(run_id) / "logs" / f"{instance_id}.log"
+
+    def _template_record(self, run_id: str, pid: int) -> Path:
+        return self._run_dir(run_id) / "forkserver" / f"{pid}.json"
+
+    # ------------------------------------------------------------ fork servers
+    def _template(self, run_id: str, extra: tuple[tuple[str, str], ...]) -> ForkServer | None:
+        """The run's fork server for specs whose non-MINIONS_ variables are `extra`,
+        started on first use; None when it could not start (spawn instead)."""
+        key = (run_id, extra)
+        with self._templates_lock:
+            if key in self._templates:
+                return self._templates[key]
+            run_dir = rundir.open_run_dir(self._run_dir(run_id))
+            record_dir = rundir.private_dir(run_dir / "forkserver")
+            template: ForkServer | None = None
+            try:
+                with rundir.open_private(record_dir / "forkserver.log", "ab") as out:
+                    template = ForkServer(self.options.python, run_id, dict(extra), out)
+            except OSError as exc:
+                log.warning("the fork server of run %s could not start (%s): its instances "
+                            "are spawned instead", run_id, exc)
+            if template is not None:
+                _write_json(record_dir / f"{template.pid}.json", {
+                    "pid": template.pid, "start_time": template.started,
+                    "driver_pid": os.getpid(), "driver_start_time": start_time(os.getpid())})
+            self._templates[key] = template
+            return template
+
+    def _drop_template(self, key: tuple[str, tuple[tuple[str, str], ...]],
+                       template: ForkServer) -> None:
+        template.close()
+        self._template_record(key[0], template.pid).unlink(missing_ok=True)
+        with self._templates_lock:
+            if self._templates.get(key) is template:
+                self._templates[key] = None
+
+    def _fork(self, spec: LaunchSpec, handle: Handle, out: Any) -> Handle | None:
+        """The instance forked by its run's template; None when there is none (spawn)."""
+        extra = tuple(sorted((k, v) for k, v in spec.environment.items()
+                             if not k.startswith("MINIONS_")))
+        template = self._template(spec.run_id, extra)
+        if template is None:
+            return None
+        try:
+            forked = template.fork(handle.instance_id, spec.environment, spec.secrets, out,
+                                   self.options.host)
+        except OSError as exc:
+            log.warning("the fork server of run %s failed (%s): its instances are spawned "
+                        "instead", spec.run_id, exc)
+            self._drop_template((spec.run_id, extra), template)
+            return None
+        handle = dataclasses.replace(
+            handle, private={"pid": forked.pid, "start_time": forked.start_time})
+        with self._pipes_lock:
+            self._port_pipes[handle.instance_id] = forked.port_pipe
+        return handle
 
     # ------------------------------------------------------------------ verbs
     def price_sheet(self) -> PriceSheet:
@@ -119,6 +190,10 @@ class LocalBackend(Backend):
     def _spawn(self, spec: LaunchSpec, handle: Handle, record: Path, log_path: Path) -> Handle:
         try:
             with rundir.open_private(log_path, "ab") as out:
+                forked = self._fork(spec, handle, out) if self.options.fork_server else None
+                if forked is not None:
+                    _write_json(record, forked.to_record())
+                    return forked
                 spawned = spawn(self.options.python, handle.instance_id, spec.environment,
                                 spec.secrets, out, self.options.host)
         except OSError:
@@ -136,7 +211,7 @@ class LocalBackend(Backend):
         proc = self._children.get(handle.instance_id)
         pid = int(handle.private["pid"])
         code = proc.poll() if proc is not None else None
-        if code is None and (proc is not None or process_matches(pid, handle.instance_id)):
+        if code is None and (proc is not None or self._alive(handle)):
             return None
         try:
             tail = self._log_path(handle.run_id, handle.instance_id).read_text()[-1500:]
@@ -144,6 +219,15 @@ class LocalBackend(Backend):
             tail = ""
         return (f"local runtime {handle.instance_id} (pid {pid}) exited"
                 f"{f' with code {code}' if code is not None else ''}; its log ends:\n{tail}")
+
+    @staticmethod
+    def _alive(handle: Handle) -> bool:
+        """A forked runtime is its pid with its start time (until it rewrote its command
+        line it carries its template's); a spawned one, its pid running its command line."""
+        pid = int(handle.private["pid"])
+        if "start_time" in handle.private:
+            return process_is(pid, handle.private["start_time"])
+        return process_matches(pid, handle.instance_id)
 
     def observe(self, handles: Sequence[Handle]) -> list[Observation]:
         return [self._observe(h) for h in handles]
@@ -224,10 +308,17 @@ class LocalBackend(Backend):
             self._record_path(handle.run_id, handle.instance_id).unlink(missing_ok=True)
 
     def close(self) -> None:
+        """Close our pipes and stop our fork servers (never the instances they forked)."""
         with self._pipes_lock:
             pipes, self._port_pipes = list(self._port_pipes.values()), {}
         for pipe in pipes:
             pipe.close()
+        with self._templates_lock:
+            templates, self._templates = dict(self._templates), {}
+        for key, template in templates.items():
+            if template is not None:
+                template.close()
+                self._template_record(key[0], template.pid).unlink(missing_ok=True)
 
     def _signal(self, handle: Handle, sig: signal.Signals) -> bool:
         return not self._death(handle) and signal_group(int(handle.private["pid"]), sig)
@@ -279,7 +370,26 @@ class LocalBackend(Backend):
                 record.unlink(missing_ok=True)  # a stale record of a process long gone
                 continue
             found.append(handle)
+        self._stop_orphaned_templates(run_id)
         return found
+
+    def _stop_orphaned_templates(self, run_id: str | None) -> None:
+        """Stop the fork servers whose driver is gone (each exits by itself when its
+        driver dies; this is for one that could not), and drop stale records."""
+        root = self.context.runs_root
+        for record in sorted(root.glob(f"{run_id or '*'}/forkserver/*.json")):
+            if not self._trusted(record.parent):
+                continue
+            data = _read_json(record) or {}
+            pid = data.get("pid")
+            if not isinstance(pid, int) or not process_is(pid, data.get("start_time")):
+                record.unlink(missing_ok=True)
+                continue
+            driver = data.get("driver_pid")
+            if isinstance(driver, int) and process_is(driver, data.get("driver_start_time")):
+                continue  # its driver is alive: that driver's to stop
+            signal_group(pid, signal.SIGKILL)
+            record.unlink(missing_ok=True)
 
     @staticmethod
     def _trusted(instances_dir: Path) -> bool:

@@ -23,6 +23,11 @@ class LocalOptions:
     host: str = "127.0.0.1"
     terminate_grace_s: float = 3.0
     """Seconds between SIGTERM and SIGKILL."""
+    fork_server: bool = True
+    """Fork each runtime from a template process that imported torch, gymnasium and
+    gRPC once per run (`minions.runtime.forkserver`): a cold start of milliseconds,
+    not a second of imports. False: spawn `python -P -m minions.runtime` per instance.
+    A template that cannot start (or fork safely) falls back to spawning, with a warning."""
 
     @classmethod
     def from_mapping(cls, raw: Mapping[str, Any]) -> LocalOptions:
