@@ -152,6 +152,11 @@ class Ledger:
         with self._lock:
             return sum(self.cost_of(life) for life in self.lives.values())
 
+    def snapshot(self) -> list[InstanceLife]:
+        """Every life, open or closed, as of now (the list is a copy; the lives are not)."""
+        with self._lock:
+            return list(self.lives.values())
+
     def open_lives(self) -> list[InstanceLife]:
         with self._lock:
             return [life for life in self.lives.values() if life.stopped_at is None]

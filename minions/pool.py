@@ -18,12 +18,15 @@ release stops the instance instead of keeping it warm.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from minions.backend import Backend, Handle, LaunchSpec
 from minions.billing import Ledger
@@ -62,6 +65,12 @@ class Worker:
         return self.handle.role
 
 
+class LaunchGate(Protocol):
+    """What may refuse a launch before it is placed (the budget watchdog)."""
+
+    def reserve(self, role: str, n: int) -> AbstractContextManager[None]: ...
+
+
 @dataclass
 class PoolStats:
     launched: int = 0
@@ -79,6 +88,9 @@ class WarmPool:
     launch_timeout_s: float = 120.0
     call_timeout_s: float = 300.0
     stats: PoolStats = field(default_factory=PoolStats)
+    gate: LaunchGate | None = None
+    """Checked around every placement (until the ledger has the instances): the
+    budget watchdog refuses launches it could not stop within the budget."""
     _warm: dict[str, list[Worker]] = field(default_factory=dict)
     _busy: dict[str, Worker] = field(default_factory=dict)
     _pending: dict[str, Handle] = field(default_factory=dict)
@@ -149,16 +161,25 @@ class WarmPool:
                 raise PoolClosedError(f"not launching {n} {role} instances: the run is ending")
             self._launches += 1
         try:
-            handles = self.backend.place(specs)
-            with self._lock:
-                for handle in handles:
-                    self.ledger.opened(handle)
-                    self._pending[handle.instance_id] = handle
-                self.stats.launched += len(handles)
+            with self.gate.reserve(role, n) if self.gate else contextlib.nullcontext():
+                handles = self.backend.place(specs)
+                with self._lock:
+                    for handle in handles:
+                        self.ledger.opened(handle)
+                        self._pending[handle.instance_id] = handle
+                    self.stats.launched += len(handles)
+                    halted = self._closing
         finally:
             with self._lock:
                 self._launches -= 1
                 self._launched.notify_all()
+        if halted:  # halted while placing: stop them now, not once they are ready
+            with self._lock:
+                for handle in handles:
+                    self._pending.pop(handle.instance_id, None)
+            self._stop_handles(handles)
+            raise PoolClosedError(f"{n} {role} instances were placed as the run ended; "
+                                  "they were stopped")
         results = wait_ready(self.backend, handles, self.launch_timeout_s, self.credentials)
         errors = [r for r in results if isinstance(r, LaunchError)]
         with self._lock:  # out of pending and into busy at once: close() sees it in one
@@ -240,6 +261,28 @@ class WarmPool:
             for handle in handles:
                 if handle.instance_id in self.ledger.lives:
                     self.ledger.closed(handle.instance_id, stopped)
+
+    def join_prewarm(self) -> None:
+        """Wait for every pre-warm in flight (a failed one is logged, not raised)."""
+        self._join_prewarm()
+
+    def halt(self) -> int:
+        """Stop everything now, from any thread, without waiting for launches in flight
+        (those stop their instances as soon as they are placed): cancel the calls in
+        flight, stop every warm, busy and starting instance and refuse launches.
+        Returns how many instances it stopped."""
+        with self._lock:
+            self._closing = True
+            busy = list(self._busy.values())
+            workers = [w for ws in self._warm.values() for w in ws] + busy
+            pending = list(self._pending.values())
+            self._warm.clear()
+        for w in busy:
+            w.client.cancel()
+        self._stop(workers)
+        if pending:
+            self._stop_handles(pending)
+        return len(workers) + len(pending)
 
     def close(self) -> None:
         """Terminate every instance the pool holds, warm, busy or starting, and

@@ -25,10 +25,9 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from minions import jsonl, rundir
 from minions.backend import Backend
@@ -38,6 +37,9 @@ from minions.errors import ConfigError, RecoveryError, RunDirectoryError
 from minions.protocol import Arrays
 from minions.scheduling import RoundState
 from minions.workload.normalize import RunningMeanStd
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger("minions.recovery")
 
@@ -67,6 +69,8 @@ class TrainingState:
 
 
 def _tensors(arrays: Arrays) -> dict[str, torch.Tensor]:
+    import torch  # here, not at import: the driver opens its backend before torch loads
+
     return {n: torch.from_numpy(np.array(a)) for n, a in arrays.items()}
 
 
@@ -76,6 +80,8 @@ def _arrays(tensors: dict[str, torch.Tensor]) -> Arrays:
 
 def save_checkpoint(run_dir: Path, run_id: str, workload_json: str, s: TrainingState) -> None:
     """Write the checkpoint atomically: a crash or a full disk keeps the last good one."""
+    import torch
+
     atomic_torch_save({
         "format": CHECKPOINT_FORMAT, "run_id": run_id, "round": s.round,
         "env_steps": s.env_steps, "kl_coef": s.kl_coef, "workload": workload_json,
@@ -91,6 +97,8 @@ def save_checkpoint(run_dir: Path, run_id: str, workload_json: str, s: TrainingS
 
 def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
     """The run's last checkpoint, or None when it has none yet; refuses other formats."""
+    import torch
+
     path = run_dir / CHECKPOINT
     if not path.exists():
         return None
@@ -139,6 +147,8 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
     A failure (ENOSPC, EACCES, ...) removes the temporary file, leaves the
     previous file untouched and raises RunDirectoryError saying so.
     """
+    import torch
+
     buffer = io.BytesIO()
     torch.save(obj, buffer)  # serialised in memory: a failed write is a plain OSError
     tmp = path.with_suffix(path.suffix + ".tmp")

@@ -64,6 +64,7 @@ def print_summary(summary: RunSummary, console: Console | None = None) -> None:
     outcome = "yes" if summary.target_reached else "no"
     rows = [
         ("stopped by", summary.stop_reason),
+        *([("why", summary.stop_detail)] if summary.stop_detail else []),
         ("target reached", f"{outcome} (target {_reward(summary.target)}, "
                            f"final {_reward(summary.final_reward)}, "
                            f"best {_reward(summary.best_reward)})"),

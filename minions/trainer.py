@@ -26,16 +26,29 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-import torch
 from tenacity import Retrying, retry_if_exception_type, stop_after_attempt
 
 from minions import driver_mark, jsonl, plugins, rundir
 from minions.backend import Backend, LaunchSpec, Resources
 from minions.backend_tables import FaultInjection, OpenedBackend, open_backend
 from minions.billing import Ledger
-from minions.budget import TERMINATE_MARGIN_S, OpenLife, RoundLimits, affordable_actors
+from minions.budget import (
+    TERMINATE_MARGIN_S,
+    BudgetStop,
+    BudgetWatchdog,
+    Observed,
+    OpenLife,
+    RoundLimits,
+    worst_case_round_cost,
+)
 from minions.config import Config, load_run_config, run_config_record
-from minions.errors import FunctionError, LaunchError, MinionsError, RunDirectoryError
+from minions.errors import (
+    FunctionError,
+    LaunchError,
+    MinionsError,
+    PoolClosedError,
+    RunDirectoryError,
+)
 from minions.placement import Credentials, observe_one
 from minions.pool import WarmPolicy, WarmPool, Worker
 from minions.protocol import Arrays, LearnResult, LearnTask, SampleResult, SampleTask
@@ -53,10 +66,6 @@ from minions.tensorboard_log import TensorBoardLog
 from minions.tls import make_run_certificate
 from minions.workload.envs import describe, env_access
 from minions.workload.normalize import RunningMeanStd, discounted_returns
-from minions.workload.policy import ActorCritic
-from minions.workload.ppo import make_optimizer
-from minions.workload.rollout import concat_rollouts
-from minions.workload.state import optimizer_to_arrays, weights_to_arrays
 
 log = logging.getLogger("minions.trainer")
 T = TypeVar("T")
@@ -121,6 +130,11 @@ class RoundMetrics:
     """Seconds the driver spent evaluating after the round (the instances idle meanwhile)."""
     learning_rate: float = 0.0
     """The learning rate of the round's update (annealed with `anneal_lr`)."""
+    actors_wanted: int = 0
+    """I_k the scheduler chose (cut to I_max) before the budget's bound: `actors` when
+    the budget did not cut it."""
+    budget_cut_reason: str = ""
+    """Why the budget cut I_k below `actors_wanted` (empty when it did not)."""
 
 
 @dataclass
@@ -267,6 +281,9 @@ class RunSummary:
     final_eval_reward: float | None = None
     best_eval_reward: float | None = None
     """The last and best mean return of the evaluations during training (eval_every)."""
+    stop_detail: str = ""
+    """Why the run stopped, in numbers, when the budget stopped it (before a round:
+    the budget left and the round's bound; mid-round: what the watchdog stopped)."""
 
 
 @dataclass
@@ -279,6 +296,7 @@ class _Opened:
     ledger: Ledger | None = None
     state: TrainingState | None = None
     stop_reason: str = STOP_ROUNDS
+    stop_detail: str = ""
 
 
 def new_run_id(name: str | None) -> str:
@@ -324,6 +342,10 @@ class Trainer:
         """Set when `run` ends, however it ends (None while it runs, or if it never did)."""
         self.faults: FaultInjection | None = None
         """The [backend.NAME.faults] plan, read when the backend is opened."""
+        self.watchdog: BudgetWatchdog | None = None
+        """The budget watchdog, started once the pool is open."""
+        self.stop_detail = ""
+        """The numbers behind a budget stop (RunSummary.stop_detail)."""
 
     @classmethod
     def resume(cls, run_dir: Path, run_overrides: dict[str, Any] | None = None,
@@ -363,19 +385,66 @@ class Trainer:
             expires_at=time.time() + run.max_lifetime_s,
         )
 
-    def _limits(self) -> RoundLimits:
+    def _limits(self, ledger: Ledger) -> RoundLimits:
+        """The round's limits: the run's measured phase times where it has any, the
+        timeouts before; every instance capped at its hard lifetime."""
         run = self.config.run
-        return RoundLimits(run.launch_timeout_s, run.call_timeout_s, run.call_retries)
+        return Observed.from_ledger(ledger).limits(
+            run.launch_timeout_s, run.call_timeout_s, run.call_retries, run.max_lifetime_s)
 
     def _affordable_actors(self, ledger: Ledger, wanted: int, warm: int,
-                           reserve: float = 0.0) -> int:
+                           reserve: float = 0.0, warm_learners: int = 0) -> int:
         """I_k cut so the round's worst case fits the budget left (minus `reserve`)."""
-        lives = [OpenLife(life.resources, life.life_seconds, ledger.sheet(life.role))
-                 for life in ledger.open_lives()]
-        return affordable_actors(wanted, self.config.run.budget - ledger.total() - reserve,
-                                 ledger.sheet("actor"), lives, self.actor_billed,
-                                 self.learner_billed, warm, self._limits(),
-                                 ledger.sheet("learner"))
+        return self._budget_plan(ledger, wanted, warm, reserve, warm_learners)[0]
+
+    def _budget_plan(self, ledger: Ledger, wanted: int, warm: int, reserve: float = 0.0,
+                     warm_learners: int = 0) -> tuple[int, str]:
+        """I_k cut to the budget, and (when it is cut) why, in numbers. A candidate below
+        the warm actors is priced with the surplus stopped (`_plan` trims them)."""
+        open_ = sorted(ledger.open_lives(), key=lambda life: life.requested_at)
+        limits = self._limits(ledger)
+        left = self.config.run.budget - ledger.total() - reserve
+        actor_sheet, learner_sheet = ledger.sheet("actor"), ledger.sheet("learner")
+
+        def bound(actors: int) -> float:
+            surplus = max(0, warm - actors)  # the oldest warm actors are trimmed
+            lives = []
+            for life in open_:
+                if surplus and life.role == "actor":
+                    surplus -= 1
+                    continue
+                lives.append(OpenLife(life.resources, life.life_seconds,
+                                      ledger.sheet(life.role)))
+            return worst_case_round_cost(actor_sheet, lives, self.actor_billed,
+                                         self.learner_billed, actors, min(warm, actors),
+                                         limits, learner_sheet, warm_learners)
+
+        actors = wanted
+        while actors >= 1 and bound(actors) > left:
+            actors -= 1
+        if actors >= wanted:
+            return actors, ""
+        why = (f"budget left ${left:.4f} < the bound of a {wanted}-actor round "
+               f"${bound(wanted):.4f} ({limits.describe()})")
+        if actors >= 1:
+            why += f"; {actors} actors fit (${bound(actors):.4f})"
+        return actors, why
+
+    def _measure_launches(self, pool: WarmPool, ledger: Ledger, wanted: int) -> None:
+        """Before a round the timeouts cut (no launch measured yet): start its instances
+        now and measure their cold starts, so its bound uses them, not the launch timeout
+        (the watchdog guards what they cost)."""
+        if self.config.run.keep_warm == 0 or self.config.run.warm_ttl_s <= 0:
+            return
+        observed = Observed.from_ledger(ledger)
+        if all(role in observed.launch_s for role in ("actor", "learner")):
+            return
+        warm = pool.warm_count("actor")
+        if wanted > warm:
+            pool.prewarm("actor", wanted - warm)
+        if pool.warm_count("learner") == 0:
+            pool.prewarm("learner")
+        pool.join_prewarm()
 
     # ------------------------------------------------------------------ the run
     def _open_run_dir(self) -> None:
@@ -415,11 +484,18 @@ class Trainer:
                 self.scheduler.load_state_dict(state.scheduler)
                 log.warning("resuming %s after round %d", self.run_id, state.round)
                 return state
+        import torch  # here: the backend opened first, so its instances start meanwhile
+
+        from minions.workload.policy import ActorCritic
+        from minions.workload.state import weights_to_arrays
+
         torch.manual_seed(run.seed)
         model = ActorCritic(self.space, cfg.hidden_sizes, cfg.normalize_obs, cfg.log_std_init)
         return TrainingState(
             round=0, env_steps=0, weights=weights_to_arrays(model),
-            optimizer=optimizer_to_arrays(model, make_optimizer(model, cfg)),
+            # a fresh Adam holds no state yet; building one here would import torch._dynamo
+            # (1-3 s of the driver's start) for an empty dict
+            optimizer={},
             kl_coef=cfg.kl_coef,
             round_state=RoundState(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, run.budget, self.max_actors),
             obs_rms=RunningMeanStd(self.space.obs_shape), ret_rms=RunningMeanStd(()))
@@ -463,6 +539,12 @@ class Trainer:
                         WarmPolicy(run.keep_warm, run.warm_ttl_s),
                         run.launch_timeout_s, run.call_timeout_s)
         stack.callback(pool.close)
+        watchdog = self.watchdog = BudgetWatchdog(
+            ledger, run.budget, pool.halt,
+            {"actor": self.actor_billed, "learner": self.learner_billed})
+        pool.gate = watchdog
+        watchdog.start()
+        stack.callback(watchdog.close)  # before pool.close: the run's own cleanup is no stop
         s = opened.state = self._initial_state()
         self.obs_rms, self.ret_rms = s.obs_rms, s.ret_rms
         opened.start = time.monotonic() - s.elapsed
@@ -504,8 +586,10 @@ class Trainer:
         wall = time.monotonic() - opened.start
         rewards = s.rewards if s is not None else []
         evals = s.eval_rewards if s is not None else []
+        detail = self.stop_detail if stop_reason == STOP_BUDGET else ""
         self.summary = RunSummary(
             run_id=self.run_id, run_dir=str(self.run_dir), stop_reason=stop_reason,
+            stop_detail=detail,
             target=self.target, target_reached=stop_reason == STOP_TARGET,
             rounds=s.round if s is not None else 0, env_steps=s.env_steps if s is not None else 0,
             wall_seconds=wall, cost=ledger.total() if ledger else 0.0, budget=run.budget,
@@ -552,21 +636,44 @@ class Trainer:
         run = self.config.run
         metrics_path = self.run_dir / "metrics.jsonl"
         for k in range(s.round + 1, run.max_rounds + 1):
+            if self.watchdog is not None:
+                self.watchdog.round = k
+                if self.watchdog.fired:  # between rounds (an evaluation, say)
+                    self.stop_detail = self.watchdog.detail()
+                    return STOP_BUDGET
             pool.reap()
             self._last_state = s.round_state
             wanted = min(self.scheduler.decide(s.round_state), self.max_actors)
-            actors = self._affordable_actors(ledger, wanted, pool.warm_count("actor"))
-            if actors < 1:
+            try:
+                actors, cut = self._plan(pool, ledger, wanted)
+            except (BudgetStop, PoolClosedError):
+                if self.watchdog is None or not self.watchdog.fired:
+                    raise
+                self.stop_detail = self.watchdog.detail()
                 return STOP_BUDGET
+            if actors < 1:
+                self.stop_detail = f"budget: not starting round {k}: {cut}"
+                log.warning("%s", self.stop_detail)
+                return STOP_BUDGET
+            if cut:
+                log.warning("round %d: I_k cut from %d to %d by the budget: %s",
+                            k, wanted, actors, cut)
             cost_before = ledger.total()
-            played, s.weights, s.optimizer, s.kl_coef = self._round(
-                k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef)
+            try:
+                played, s.weights, s.optimizer, s.kl_coef = self._round(
+                    k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef)
+            except (BudgetStop, PoolClosedError, FunctionError, LaunchError):
+                if self.watchdog is None or not self.watchdog.fired:
+                    raise
+                self.stop_detail = self.watchdog.detail()
+                return STOP_BUDGET
             s.round, s.env_steps = k, s.env_steps + played.collected.env_steps
             total_cost = ledger.total()
             s.elapsed = time.monotonic() - start
             m = round_metrics(played, RunTotals(s.env_steps, total_cost - cost_before, total_cost,
                                                 run.budget - total_cost, s.elapsed))
             m.learning_rate = self.config.workload.learning_rate_at(k, run.max_rounds)
+            m.actors_wanted, m.budget_cut_reason = wanted, cut
             if m.reward_mean is not None:
                 s.rewards.append(m.reward_mean)
             s.round_state = RoundState(
@@ -588,6 +695,22 @@ class Trainer:
             if self.target is not None and judged is not None and judged >= self.target:
                 return STOP_TARGET
         return STOP_ROUNDS
+
+    def _plan(self, pool: WarmPool, ledger: Ledger, wanted: int) -> tuple[int, str]:
+        """I_k for the round: `wanted` cut to the budget's bound, and why it was cut. When
+        the launch timeouts cut it, the round's instances are started first and the bound
+        recomputed with their measured cold starts; warm actors beyond I_k are stopped."""
+        warm = pool.warm_count("actor")
+        actors, cut = self._budget_plan(ledger, wanted, warm,
+                                        warm_learners=pool.warm_count("learner"))
+        if actors < wanted:
+            self._measure_launches(pool, ledger, wanted)
+            warm = pool.warm_count("actor")
+            actors, cut = self._budget_plan(ledger, wanted, warm,
+                                            warm_learners=pool.warm_count("learner"))
+        if 1 <= actors < warm:
+            pool.trim("actor", actors)
+        return actors, cut
 
     def _evaluate(self, m: RoundMetrics, s: TrainingState) -> RoundMetrics:
         """Play `eval_episodes` deterministic episodes with the policy the next round
@@ -616,6 +739,8 @@ class Trainer:
         collected = self._collect(k, actors, pool, ledger, weights)
         if k < self.config.run.max_rounds:
             self._prewarm_next_round(pool, ledger)
+        from minions.workload.rollout import concat_rollouts  # torch is loaded by now
+
         batch = concat_rollouts([r.rollout for r in collected.results])
         updated = self._update(k, batch, pool, ledger, weights, optimizer_state, kl_coef)
         played = PlayedRound(k, actors, collected, updated,
@@ -721,7 +846,7 @@ class Trainer:
         warm = pool.warm_count("actor")
         if forecast <= warm:
             return
-        limits = self._limits()
+        limits = self._limits(ledger)
         learner_phase = (1 + limits.call_retries) * ledger.sheet("learner").cost(
             self.learner_billed, limits.horizon_s)
         forecast = self._affordable_actors(ledger, forecast, warm, reserve=learner_phase)
@@ -782,6 +907,24 @@ class Trainer:
             log.warning("%s; launching %s instances one by one", exc, role)
             return Slots(role, [None] * n, attempts - 1, failures=1)
 
+    def _check_budget(self) -> None:
+        """Raise BudgetStop once the budget watchdog has stopped the run: no retry then."""
+        if self.watchdog is not None and self.watchdog.fired:
+            raise BudgetStop(self.watchdog.message)
+
+    def _call_unless_halted(self, pool: WarmPool, slots: Slots, slot: int, worker: Worker,
+                            call: Callable[[Worker], T]) -> T:
+        """`call(worker)`; a failure once the budget watchdog has stopped the run (a
+        cancelled call, a closed channel) raises BudgetStop, never retried."""
+        try:
+            return call(worker)
+        except Exception as exc:
+            if self.watchdog is None or not self.watchdog.fired:
+                raise
+            slots.workers[slot] = None
+            pool.release([worker], healthy=False)
+            raise BudgetStop(self.watchdog.message) from exc
+
     def _with_retries(self, pool: WarmPool, ledger: Ledger, slots: Slots, slot: int,
                       call: Callable[[Worker], T]) -> T:
         """Run `call` on the slot's worker; if the call or a launch fails, drop that
@@ -797,6 +940,7 @@ class Trainer:
             with attempt:
                 if slot in slots.cancelled:
                     raise StragglerCancelled(f"slot {slot} was cancelled at the round deadline")
+                self._check_budget()
                 worker = slots.workers[slot]
                 if worker is None:
                     try:
@@ -805,7 +949,7 @@ class Trainer:
                         slots.failed()
                         raise
                 try:
-                    result = call(worker)
+                    result = self._call_unless_halted(pool, slots, slot, worker, call)
                 except FunctionError as exc:
                     slots.workers[slot] = None
                     self._note_interruption(pool, worker)

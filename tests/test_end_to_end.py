@@ -109,21 +109,23 @@ def test_gc_removes_the_instances_a_killed_driver_left(tmp_path: Path) -> None:
 
 
 def test_budget_is_never_exceeded_and_stops_the_run(tmp_path: Path) -> None:
-    # one round's worst case under these limits, without retries: 2 actors and
-    # up to 2 learner launches, each for 2 x (launch + call) + 10 s; the
-    # budget pays for it and a few rounds more
-    horizon = 2 * (30 + 30) + 10
-    worst = (2 * prices.cost(Resources(1.0, 1.5), horizon)
-             + 2 * prices.cost(Resources(2.0, 4.0), horizon))
-    budget = worst + 0.0002
-    result = deploy(tmp_path, "--run-name", "money", "--actors", "2", "--target", "1e9",
-                    "--max-rounds", "1000", "--budget", f"{budget:.8f}",
-                    "--launch-timeout-s", "30", "--call-timeout-s", "30", "--call-retries", "0",
+    """A run whose seconds are dear (a price sheet override: $400 a vCPU-hour) spends its
+    budget in a few rounds: it stops by budget, before a round or by the watchdog, and
+    never spends more."""
+    config = tmp_path / "dear.toml"
+    config.write_text("[backend.local.prices]\nvcpu_hour = 400.0\ngb_hour = 0.0\n")
+    # round 1's bound (from the timeouts) is about $19 and a measured round's about $16, so
+    # the run spends a few dollars, a few seconds, and stops before a round it cannot pay
+    budget = 20.0
+    result = deploy(tmp_path, "--config", str(config), "--run-name", "money", "--actors", "2",
+                    "--target", "1e9", "--max-rounds", "1000", "--budget", f"{budget}",
+                    "--launch-timeout-s", "10", "--call-timeout-s", "6", "--call-retries", "0",
                     "--steps-per-env", "64", "--num-envs", "2", "--epochs", "1")
     run_dir = tmp_path / "runs" / "money"
     assert result.returncode == 1, result.stderr[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["stop_reason"] == "budget"
+    assert summary["stop_reason"] == "budget", summary
+    assert summary["stop_detail"].startswith("budget:"), summary
     assert 1 <= summary["rounds"] < 1000
     assert summary["cost"] <= budget
     assert summary["cost"] == pytest.approx(

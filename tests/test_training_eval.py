@@ -84,3 +84,14 @@ def test_a_checkpoint_from_before_a_new_workload_field_still_resumes() -> None:
     assert _same_workload(json.dumps(saved, sort_keys=True), current)
     saved["learning_rate"] = 1.0
     assert not _same_workload(json.dumps(saved, sort_keys=True), current)
+
+
+def test_the_driver_loads_torch_only_after_its_backend_is_open() -> None:
+    """torch takes about a second to import: the local backend's fork server imports it
+    meanwhile, so a run's first instances are ready sooner."""
+    code = ("import sys\nfrom minions.config import load_config\nfrom minions.trainer import "
+            "Trainer\nTrainer(load_config(None, {'backend': 'local'}, {}))\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
