@@ -12,10 +12,8 @@ from pathlib import Path
 import pytest
 
 from minions import jsonl
-from minions.backend import Resources
 from minions.billing import read_ledger
 from minions.testing import kill_resume
-from minions_local.config import ACI_LINUX_EAST_US as prices
 from tests.conftest import run_instance_ids, runtime_pids
 
 DEPLOY = [*kill_resume.DEPLOY, "--backend", "local"]
