@@ -41,5 +41,8 @@ def test_a_run_finishes_while_a_no_token_client_holds_bodiless_calls(tmp_path: P
     instances = len(list((runs_root / "attacked" / "logs").glob("*.log")))
     assert flood.opened >= 16 * 2, (flood.opened, instances)  # it really held calls open
     refused = flood.ended.get("UNAUTHENTICATED", 0)
-    assert refused >= 0.9 * sum(flood.ended.values()), flood.ended
+    # the calls held open when the run stops its instances end UNAVAILABLE (at most the
+    # 16 per instance the flood keeps open); every other call must have been refused
+    held_at_stop = min(flood.ended.get("UNAVAILABLE", 0), 16 * instances)
+    assert refused >= 0.9 * (sum(flood.ended.values()) - held_at_stop), flood.ended
     assert attacked <= 2 * quiet + 5, f"attacked {attacked:.1f} s vs quiet {quiet:.1f} s"
