@@ -209,10 +209,15 @@ def affordable_actors(wanted: int, budget_left: float, prices: PriceSheet,
                       learner_prices: PriceSheet | None = None,
                       warm_learners: int = 0) -> int:
     """The largest I_k <= wanted whose worst case fits `budget_left` (0: stop)."""
+    return largest_affordable(wanted, budget_left, lambda actors: worst_case_round_cost(
+        prices, open_lives, actor, learner, actors, warm_actors, limits, learner_prices,
+        warm_learners))
+
+
+def largest_affordable(wanted: int, budget_left: float, bound: Callable[[int], float]) -> int:
+    """The largest I_k <= wanted whose round `bound(I_k)` fits `budget_left` (0: none)."""
     actors = wanted
-    while actors >= 1 and worst_case_round_cost(prices, open_lives, actor, learner, actors,
-                                                warm_actors, limits, learner_prices,
-                                                warm_learners) > budget_left:
+    while actors >= 1 and bound(actors) > budget_left:
         actors -= 1
     return max(0, actors)
 

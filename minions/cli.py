@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from minions import plugins
+from minions.cli_errors import fail
 from minions.config import (
     LEGACY_SCHEDULER_FIELDS,
     RunConfig,
@@ -99,11 +100,6 @@ def _backend_flag(backend: str | None) -> dict[str, str]:
     return {} if backend is None else {"backend": backend}
 
 
-def _fail(exc: MinionsError) -> None:
-    click.secho(f"error: {exc}", fg="red", err=True)
-    sys.exit(2)
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.option("-v", "--verbose", is_flag=True, help="log what the driver does")
 def main(verbose: bool) -> None:
@@ -164,7 +160,7 @@ def deploy(config_file: Path | None, resume_dir: Path | None,
     except KeyboardInterrupt:
         _interrupted(trainer)
     except MinionsError as exc:
-        _fail(exc)
+        fail(exc)
     except Exception:  # a bug, not a stop: its own exit code, never 1 (stopped short)
         traceback.print_exc()
         click.secho("error: minions failed unexpectedly (traceback above; please report it). "
@@ -223,7 +219,7 @@ def doctor(backend: str | None, config_file: Path | None) -> None:
         finally:
             be.close()
     except MinionsError as exc:
-        _fail(exc)
+        fail(exc)
     for check in checks:
         mark = click.style("ok  ", fg="green") if check.ok else click.style("FAIL", fg="red")
         click.echo(f"{mark} {check.name}: {check.detail}")
@@ -250,7 +246,7 @@ def gc(backend: str | None, config_file: Path | None, run_id: str | None, all_ru
     from minions.backend_tables import open_backend
 
     if not run_id and not all_runs:
-        _fail(MinionsError("say which instances: --run RUN_ID, or --all for every run"))
+        fail(MinionsError("say which instances: --run RUN_ID, or --all for every run"))
     try:
         config = load_config(config_file, _backend_flag(backend), {})
         root = Path(runs_root or config.run.runs_root)
@@ -265,7 +261,7 @@ def gc(backend: str | None, config_file: Path | None, run_id: str | None, all_ru
         be.close()
         click.echo(f"{len(leftovers)} leftover instance(s) {'found' if dry_run else 'removed'}")
     except MinionsError as exc:
-        _fail(exc)
+        fail(exc)
 
 
 main.add_command(scheduler)

@@ -18,25 +18,16 @@ import os
 from pathlib import Path
 
 from minions import rundir
+from minions.localproc import process_is, start_time
 
 DRIVER_FILE = "driver.json"
-
-
-def _start_time(pid: int) -> int | None:
-    """The process's start time in clock ticks after boot (/proc/PID/stat field 22)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = stat.rpartition(")")[2].split()
-    return int(fields[19]) if len(fields) > 19 and fields[0] != "Z" else None
 
 
 def mark(run_dir: Path) -> None:
     """Record this process as the run's driver."""
     pid = os.getpid()
     rundir.write_private(run_dir / DRIVER_FILE,
-                         json.dumps({"pid": pid, "start_time": _start_time(pid)}))
+                         json.dumps({"pid": pid, "start_time": start_time(pid)}))
 
 
 def clear(run_dir: Path) -> None:
@@ -50,7 +41,7 @@ def running(run_dir: Path) -> int | None:
     """The pid of the run's live driver, or None (no record, or its driver is gone)."""
     try:
         data = json.loads((run_dir / DRIVER_FILE).read_text())
-        pid, started = int(data["pid"]), data["start_time"]
+        pid = int(data["pid"])
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return pid if started is not None and _start_time(pid) == started else None
+    return pid if process_is(pid, data.get("start_time")) else None

@@ -28,7 +28,7 @@ import torch
 from minions import rundir
 from minions.config import WorkloadConfig, load_run_config
 from minions.errors import ConfigError, RecoveryError, RunDirectoryError, WireError
-from minions.recovery import CHECKPOINT, CHECKPOINT_FORMAT
+from minions.recovery import CHECKPOINT, read_checkpoint
 from minions.workload.envs import SpaceInfo, describe
 from minions.workload.policy import ActorCritic
 from minions.workload.state import load_weights
@@ -197,25 +197,12 @@ def load_policy(run_dir: str | os.PathLike[str]) -> Policy:
     run_dir = Path(run_dir)
     workload = _workload(run_dir)
     path = run_dir / CHECKPOINT
-    if not path.is_file():
+    data = read_checkpoint(run_dir, workload.to_json(), "loaded")
+    if data is None:
         raise RecoveryError(
             f"{path} does not exist: the run has not finished a round yet (a checkpoint is "
             f"written after each round, or every checkpoint_every rounds); train it further "
             f"with `minions deploy --resume {run_dir}`")
-    try:
-        data = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as exc:  # torch raises several types for a corrupt file
-        raise RecoveryError(f"{path} cannot be read ({exc}); it is not a checkpoint minions "
-                            "wrote, or it is damaged (resume the run to write a new one)"
-                            ) from exc
-    found = data.get("format") if isinstance(data, dict) else None
-    if found != CHECKPOINT_FORMAT:
-        raise RecoveryError(
-            f"{path} is checkpoint format {found!r}, this minions reads format "
-            f"{CHECKPOINT_FORMAT}; load it with the minions version that wrote it")
-    if data.get("workload") != workload.to_json():
-        raise RecoveryError(f"{path} was written for another workload than "
-                            f"{run_dir / CONFIG} describes; put the run's own files together")
     tensors = data.get("weights")
     if not isinstance(tensors, dict) or not all(isinstance(t, torch.Tensor)
                                                 for t in tensors.values()):

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING
 
 import click
 
+from minions.cli_errors import fail
 from minions.errors import MinionsError
 
 if TYPE_CHECKING:
@@ -20,12 +20,6 @@ EVAL_FILE = "eval.json"
 EXPORT_FORMATS = ("torchscript", "onnx")
 """minions.export.FORMATS (not imported here: it loads torch, which --help need not)."""
 EXTENSIONS = {"torchscript": ".pt", "onnx": ".onnx"}
-
-
-def _fail(exc: MinionsError | OSError) -> NoReturn:
-    message = f"{exc.strerror}: {exc.filename}" if isinstance(exc, OSError) else str(exc)
-    click.secho(f"error: {message}", fg="red", err=True)
-    sys.exit(2)
 
 
 @contextmanager
@@ -84,7 +78,7 @@ def eval_command(run_dir: Path, episodes: int, seed: int, stochastic: bool,
         out = run_dir / EVAL_FILE
         rundir.write_private(out, result.to_json() + "\n")
     except (MinionsError, OSError) as exc:
-        _fail(exc)
+        fail(exc)
     mode = "stochastic" if stochastic else "deterministic"
     click.echo(f"{result.env_id}: {result.episodes} episodes, {mode}, seeds {seed}.."
                f"{seed + episodes - 1} ({result.seconds:.1f} s)")
@@ -126,7 +120,7 @@ def export_command(run_dir: Path, fmt: str, out: Path | None, progress: bool) ->
         if out.resolve().parent == run_dir.resolve():
             out.chmod(0o600)  # the run folder's files are the user's alone (minions.rundir)
     except (MinionsError, OSError) as exc:
-        _fail(exc)
+        fail(exc)
     click.echo(exported.describe())
     if fmt == "onnx":
         click.echo(f"  onnxruntime.InferenceSession({str(out)!r}).run(None, "

@@ -95,24 +95,37 @@ def save_checkpoint(run_dir: Path, run_id: str, workload_json: str, s: TrainingS
     }, run_dir / CHECKPOINT)
 
 
-def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
-    """The run's last checkpoint, or None when it has none yet; refuses other formats."""
+def read_checkpoint(run_dir: Path, workload_json: str, then: str) -> dict[str, Any] | None:
+    """checkpoint.pt's contents (tensors and plain values), once its format and workload
+    are checked against the run's; None when the run has none yet. `then` is what the
+    caller does with it ("resumed", "loaded"), for the errors."""
     import torch
 
     path = run_dir / CHECKPOINT
     if not path.exists():
         return None
     try:
-        data = torch.load(path, weights_only=True)
+        data = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as exc:  # torch raises several types for a corrupt file
-        raise RecoveryError(f"{path} cannot be read ({exc}); the run cannot be resumed") from exc
+        raise RecoveryError(f"{path} cannot be read ({exc}): it is damaged, or not a "
+                            f"checkpoint minions wrote; the run cannot be {then}") from exc
     found = data.get("format") if isinstance(data, dict) else None
     if found != CHECKPOINT_FORMAT:
         raise RecoveryError(
             f"{path} is checkpoint format {found!r}, this minions reads format "
-            f"{CHECKPOINT_FORMAT}; resume it with the minions version that wrote it")
-    if not _same_workload(data["workload"], workload_json):
+            f"{CHECKPOINT_FORMAT}; the run can be {then} with the minions version that "
+            "wrote it")
+    if not isinstance(data.get("workload"), str) \
+            or not _same_workload(data["workload"], workload_json):
         raise RecoveryError(f"{path} was written for another workload than {run_dir}/config.json")
+    return data
+
+
+def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
+    """The run's last checkpoint, or None when it has none yet; refuses other formats."""
+    data = read_checkpoint(run_dir, workload_json, "resumed")
+    if data is None:
+        return None
     obs_rms = RunningMeanStd(tuple(data["obs_rms"]["mean"].shape))
     obs_rms.mean = data["obs_rms"]["mean"].numpy()
     obs_rms.var = data["obs_rms"]["var"].numpy()

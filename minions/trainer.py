@@ -39,6 +39,7 @@ from minions.budget import (
     Observed,
     OpenLife,
     RoundLimits,
+    largest_affordable,
     worst_case_round_cost,
 )
 from minions.config import Config, load_run_config, run_config_record
@@ -419,9 +420,7 @@ class Trainer:
                                          self.learner_billed, actors, min(warm, actors),
                                          limits, learner_sheet, warm_learners)
 
-        actors = wanted
-        while actors >= 1 and bound(actors) > left:
-            actors -= 1
+        actors = largest_affordable(wanted, left, bound)
         if actors >= wanted:
             return actors, ""
         why = (f"budget left ${left:.4f} < the bound of a {wanted}-actor round "

@@ -26,15 +26,7 @@ from minions.billing import Ledger, read_ledger
 from minions.budget import BudgetWatchdog, Observed, OpenLife, affordable_actors
 from minions.testing import kill_resume
 from tests.conftest import run_instance_ids, runtime_pids
-
-prices_st = st.builds(
-    PriceSheet, name=st.just("random"),
-    vcpu_second=st.floats(1e-7, 1e-2), gb_second=st.floats(0.0, 1e-3),
-    gpu_second=st.floats(0.0, 1e-2),
-    granularity_s=st.sampled_from([1.0, 0.5, 60.0]), minimum_s=st.sampled_from([0.0, 60.0]),
-)
-resources_st = st.builds(Resources, vcpus=st.floats(0.25, 4.0), memory_gb=st.floats(0.5, 16.0),
-                         gpus=st.integers(0, 1))
+from tests.test_budget import prices_st, resources_st  # the same price and size space
 
 
 @settings(max_examples=200, deadline=None)

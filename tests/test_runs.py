@@ -14,6 +14,7 @@ from click.testing import CliRunner
 from minions import driver_mark
 from minions.cli import main
 from minions.errors import RunDirectoryError
+from minions.localproc import start_time
 from minions.trainer import Trainer
 from tests.test_report import copy_run
 
@@ -71,7 +72,7 @@ def test_runs_says_when_there_are_none(tmp_path: Path) -> None:
 
 def _driven_by(run: Path, proc: subprocess.Popen[bytes]) -> None:
     """Make `proc` the run's recorded driver (as its own mark() would)."""
-    start = driver_mark._start_time(proc.pid)
+    start = start_time(proc.pid)
     (run / driver_mark.DRIVER_FILE).write_text(json.dumps({"pid": proc.pid,
                                                            "start_time": start}))
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 from pathlib import Path
 
 import click
@@ -15,14 +14,9 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from minions import rundir
+from minions.cli_errors import fail
 from minions.errors import MinionsError
 from minions.results.runfolder import RunFolder, read_run, scan_runs
-
-
-def _fail(exc: MinionsError) -> None:
-    """As the other commands do: `error: ...` on stderr, exit code 2."""
-    click.secho(f"error: {exc}", fg="red", err=True)
-    sys.exit(2)
 
 
 def _write(path: Path, data: str | bytes) -> None:
@@ -85,7 +79,7 @@ def report(run_dirs: tuple[Path, ...], out: Path | None, png_dir: Path | None) -
                     written.append(png_dir / f"{plot.name}.png")
             progress.advance(plotting)
     except MinionsError as exc:
-        _fail(exc)
+        fail(exc)
     for r in folders:
         if not r.state.complete:
             click.secho(f"note: {r.run_id}: {r.state.detail}", fg="yellow", err=True)
@@ -118,7 +112,7 @@ def runs(root: Path | None) -> None:
     try:
         found, unreadable = scan_runs(root)
     except OSError as exc:
-        _fail(MinionsError(f"cannot list {root}: {exc.strerror}"))
+        fail(MinionsError(f"cannot list {root}: {exc.strerror}"))
     if not found and not unreadable:
         click.echo(f"no runs in {root}")
         return

@@ -42,6 +42,8 @@ import threading
 import traceback
 from collections.abc import Mapping
 
+from minions.localproc import start_time
+
 PRELOAD = ("numpy", "torch", "torch._dynamo", "gymnasium", "grpc", "grpc_health.v1.health",
            "minions.runtime.server", "minions.runtime.__main__", "minions.workload.envs")
 """Imported once, in the template (torch._dynamo: what a learner's first Adam imports)."""
@@ -80,11 +82,6 @@ def _stat_fields(pid: int | str = "self") -> list[str]:
     """/proc/PID/stat from field 3 on (index 0 is field 3, the state)."""
     with open(f"/proc/{pid}/stat") as fh:
         return fh.read().rpartition(")")[2].split()
-
-
-def start_time(pid: int | str = "self") -> int:
-    """Field 22 of /proc/PID/stat: when the process started, in clock ticks since boot."""
-    return int(_stat_fields(pid)[19])
 
 
 def _overwrite(start: int, end: int, data: bytes) -> bool:
@@ -175,10 +172,7 @@ def _fork(control: socket.socket, request: Mapping[str, object], fds: list[int]
                 sys.stderr.flush()
         finally:
             os._exit(code)
-    try:
-        return {"pid": pid, "start_time": start_time(pid)}
-    except OSError:  # it is gone already: its log says why
-        return {"pid": pid, "start_time": None}
+    return {"pid": pid, "start_time": start_time(pid)}  # None: gone already (its log says why)
 
 
 def _reap(children: set[int]) -> None:

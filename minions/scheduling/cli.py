@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import re
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import click
 
+from minions.cli_errors import fail
 from minions.errors import ConfigError, MinionsError
 
 EPISODE_SOURCES = ("sim", "real")
@@ -101,8 +101,7 @@ def train(source: str, env_id: str, traces: Path | None, max_actors: int, max_ro
                 episodes_per_update=episodes_per_update, eval_episodes=eval_episodes,
                 seed=seed, history=history, on_episode=on_episode)
     except MinionsError as exc:
-        click.secho(f"error: {exc}", fg="red", err=True)
-        sys.exit(2)
+        fail(exc)
     click.echo(f"trained {report.episodes} episodes ({source}); best score "
                f"{report.best_score:.3f}: {report.best_path}; last: {report.last_path}; "
                f"curve: {report.curve_path}")
