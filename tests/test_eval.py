@@ -237,6 +237,23 @@ def test_load_policy_says_what_is_wrong_with_a_folder(run_copy: Path, tmp_path: 
         load_policy(run_copy)
 
 
+def test_a_checkpoint_from_before_a_new_workload_field_loads_as_it_resumes(
+        run_copy: Path) -> None:
+    """Written before `anneal_lr` existed: --resume takes it, and so must load_policy."""
+    checkpoint = run_copy / "checkpoint.pt"
+    data = torch.load(checkpoint, weights_only=True)
+    workload = json.loads(data["workload"])
+    del workload["anneal_lr"]
+    data["workload"] = json.dumps(workload, sort_keys=True)
+    torch.save(data, checkpoint)
+    assert load_policy(run_copy).env_id == "CartPole-v1"
+    workload["learning_rate"] = 1.0  # another workload is still refused
+    data["workload"] = json.dumps(workload, sort_keys=True)
+    torch.save(data, checkpoint)
+    with pytest.raises(RecoveryError, match="another workload"):
+        load_policy(run_copy)
+
+
 # ---------------------------------------------------------------------------- CLI
 
 
