@@ -2,11 +2,12 @@
 
 A cloud function has its vCPUs to itself. A local one shares the machine,
 and a torch op split over more threads than there are free cores waits at
-every barrier for the thread that is not running: on this 2-core machine a
-CartPole-sized PPO update took 0.30 s on 2 threads, 0.46 s on 1, and 2.6 s
-on 2 threads with one core kept busy by another process (1 thread: 0.55 s).
-OMP_WAIT_POLICY=PASSIVE halves that loss but doubles the quiet time
-(0.65 s), so the fix is the thread count, not the waiting.
+every barrier for the thread that is not running: on this 2-core machine the
+default CartPole update took 0.42 s on 2 threads and 0.45 s on 1, and 1.43 s
+on 2 threads with one core kept busy by another process (1 thread: 0.41 s).
+OMP_WAIT_POLICY=PASSIVE cuts that loss (0.59 s) but makes the quiet update
+0.66 s, so the fix is the thread count, not the waiting (`bench/learner.py
+threads`, medians of 3).
 
 `CpuShare` measures, over each learn call, how much CPU time other
 processes took on this process's allowed CPUs (/proc/stat's busy ticks

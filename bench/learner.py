@@ -1,0 +1,157 @@
+"""Where a learner's update time goes: torch threads on a shared machine, and minibatch size.
+
+Two measurements, each of the real `minions.workload.ppo.ppo_update` in its own
+subprocess (torch's thread pool is set once per process), one after the
+other, with the 1-minute load average printed before each:
+
+  threads   a CartPole-sized update (4 actors x 4 envs x 512 steps, the
+            default preset: 4 epochs of minibatch 512) on 1 and on 2 torch
+            threads, quiet and beside a process spinning on one core, and on
+            2 threads with OMP_WAIT_POLICY=PASSIVE. This is why the runtime
+            fits its threads to the free CPUs (minions/runtime/cpus.py).
+  minibatch a Hopper-sized update (--preset mujoco: 4 x 1024 steps, 10
+            epochs) on 1 thread at minibatch 64 (the preset's) and 256.
+            `--profile` adds torch's profiler table for minibatch 64.
+
+Medians over --repeats updates (after one warm-up update). Random
+observations and rewards of the right shapes: the time of an update does
+not depend on their values.
+
+    .venv/bin/python bench/learner.py                 # both, 3 repeats
+    .venv/bin/python bench/learner.py minibatch --profile
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+from _common import busy_note, median, table
+
+SPIN = [sys.executable, "-c", "while True: pass"]
+TAG = "LEARNER_RESULT "
+
+
+def rollout(steps: int, envs: int, obs_dim: int, act_dim: int | None) -> dict[str, Any]:
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    actions = (rng.integers(0, 2, (steps, envs)) if act_dim is None
+               else rng.standard_normal((steps, envs, act_dim)).astype(np.float32))
+    return {"obs": rng.standard_normal((steps, envs, obs_dim)).astype(np.float32),
+            "actions": actions, "logp": rng.standard_normal((steps, envs)).astype(np.float32) - 1,
+            "values": rng.standard_normal((steps, envs)).astype(np.float32),
+            "rewards": rng.standard_normal((steps, envs)).astype(np.float32),
+            "bootstrap": np.zeros((steps, envs), np.float32),
+            "dones": rng.random((steps, envs)) < 0.01, "last_values": np.zeros(envs, np.float32)}
+
+
+def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool) -> None:
+    """In the subprocess: time `repeats` updates, print one tagged JSON line."""
+    import torch
+
+    from minions.config import load_config
+    from minions.workload.envs import describe
+    from minions.workload.policy import ActorCritic
+    from minions.workload.ppo import make_optimizer, ppo_update
+
+    torch.set_num_threads(threads)
+    if task == "threads":
+        cfg = load_config(None, {}, {"env_id": "CartPole-v1"}).workload
+        batch = rollout(cfg.steps_per_env, 4 * cfg.num_envs, 4, None)
+    else:
+        cfg = load_config(None, {"preset": "mujoco"},
+                          {"env_id": "Hopper-v5", "minibatch_size": minibatch}).workload
+        batch = rollout(cfg.steps_per_env, 4, 11, 3)
+    model = ActorCritic(describe(cfg.env_id), cfg.hidden_sizes, cfg.normalize_obs)
+    optimizer = make_optimizer(model, cfg)
+    ppo_update(model, optimizer, batch, cfg, 0.0, 0)  # warm-up
+    times = []
+    for seed in range(1, repeats + 1):
+        started = time.perf_counter()
+        ppo_update(model, optimizer, batch, cfg, 0.0, seed)
+        times.append(time.perf_counter() - started)
+    if profile:
+        from torch.profiler import ProfilerActivity
+        from torch.profiler import profile as torch_profile
+
+        with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+            ppo_update(model, optimizer, batch, cfg, 0.0, repeats + 1)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15),
+              file=sys.stderr)
+    print(TAG + json.dumps({"median_s": median(times), "times": times}), flush=True)
+
+
+def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: bool = False,
+            passive: bool = False, profile: bool = False) -> dict[str, Any]:
+    env = dict(os.environ)
+    if passive:
+        env["OMP_WAIT_POLICY"] = "PASSIVE"
+    load = os.getloadavg()[0]
+    spinner = subprocess.Popen(SPIN) if spin else None
+    try:
+        if spinner is not None:
+            time.sleep(0.5)
+        proc = subprocess.run(
+            [sys.executable, __file__, "--worker", task, "--threads", str(threads),
+             "--minibatch", str(minibatch), "--repeats", str(repeats),
+             *(["--profile"] if profile else [])],
+            capture_output=True, text=True, env=env)
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-2000:])
+    if profile:
+        print(proc.stderr)
+    line = next(x for x in proc.stdout.splitlines() if x.startswith(TAG))
+    return {**json.loads(line[len(TAG):]), "load1": load}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("task", nargs="?", choices=("threads", "minibatch", "all"), default="all")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--minibatch", type=int, default=64, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        worker(args.worker, args.threads, args.minibatch, args.repeats, args.profile)
+        return 0
+    note = busy_note()
+    if note:
+        print(note)
+    if args.task in ("threads", "all"):
+        cases = [("1 thread, quiet", 1, False, False), ("2 threads, quiet", 2, False, False),
+                 ("2 threads PASSIVE, quiet", 2, False, True),
+                 ("1 thread, a core spinning", 1, True, False),
+                 ("2 threads, a core spinning", 2, True, False),
+                 ("2 threads PASSIVE, a core spinning", 2, True, True)]
+        rows = []
+        for name, threads, spin, passive in cases:
+            r = measure("threads", threads, args.repeats, spin=spin, passive=passive)
+            rows.append([name, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
+        print(table("CartPole-sized update (default preset), median s", ["case", "s", "load1"],
+                    rows))
+    if args.task in ("minibatch", "all"):
+        rows = []
+        for minibatch in (64, 256):
+            r = measure("minibatch", 1, args.repeats, minibatch=minibatch,
+                        profile=args.profile and minibatch == 64)
+            rows.append([minibatch, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
+        print(table("Hopper-sized update (mujoco preset), 1 thread, median s",
+                    ["minibatch", "s", "load1"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
