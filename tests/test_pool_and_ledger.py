@@ -168,6 +168,7 @@ def test_close_stops_a_launch_in_flight_and_refuses_later_ones(tmp_path: Path) -
     stop it, and every later launch is refused, so nothing outlives the run."""
     backend = SlowLaunchBackend(BackendContext(runs_root=tmp_path / "runs", run_id="test-run"))
     pool = make_pool(backend, tmp_path, WarmPolicy(keep=-1, ttl_s=30.0))
+    SlowLaunchBackend.proceed.set()         # the first launch goes straight through
     [warm] = pool.acquire("actor", 1)
     pool.release([warm])
     outcome: list[BaseException] = []

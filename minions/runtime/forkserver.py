@@ -51,6 +51,9 @@ OPTIONAL = ("mujoco", "ale_py")
 """Imported when installed."""
 MAX_REQUEST_BYTES = 1 << 20
 REAP_INTERVAL_S = 0.2
+SESSION_WAIT_S = 5.0
+"""Longest a fork's reply waits for the child to lead its own session: until it does,
+a stop's killpg(pid) finds no group and the child would be taken for gone."""
 RUNTIME_TITLE = ("-P", "-m", "minions.runtime", "--instance-id")
 """What a child's command line says after its executable (`localproc.RUNTIME_ARGV`)."""
 
@@ -106,9 +109,10 @@ def retitle(argv: list[str], environment: Mapping[str, str]) -> tuple[bool, bool
 
 
 def _child(control: socket.socket, request: Mapping[str, object], port_fd: int,
-           log_fd: int) -> int:
+           log_fd: int, session_fd: int) -> int:
     """In the forked child: become the instance's runtime, serve, return the exit code."""
     os.setsid()
+    os.close(session_fd)  # tells the template the group exists
     control.close()
     instance_id = str(request["instance_id"])
     environment = {str(k): str(v) for k, v in dict(request["environment"]).items()}  # type: ignore[call-overload]
@@ -161,17 +165,24 @@ def _fork(control: socket.socket, request: Mapping[str, object], fds: list[int]
         return {"error": f"the fork server cannot fork safely: {unsafe}"}
     sys.stdout.flush()
     sys.stderr.flush()
+    session_r, session_w = os.pipe()
     pid = os.fork()
     if pid == 0:
         code = 70
         try:
-            code = _child(control, request, port_fd, log_fd)
+            os.close(session_r)
+            code = _child(control, request, port_fd, log_fd, session_w)
         except BaseException:
             with contextlib.suppress(BaseException):
                 traceback.print_exc()
                 sys.stderr.flush()
         finally:
             os._exit(code)
+    os.close(session_w)
+    # EOF once the child has its session (or died): a stop right after this reply (seen
+    # on a loaded machine) would otherwise signal a group that is not there yet
+    select.select([session_r], [], [], SESSION_WAIT_S)
+    os.close(session_r)
     return {"pid": pid, "start_time": start_time(pid)}  # None: gone already (its log says why)
 
 

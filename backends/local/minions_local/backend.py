@@ -58,6 +58,9 @@ from minions.localproc import (
 from minions_local.config import ACI_LINUX_EAST_US, LocalOptions
 
 log = logging.getLogger("minions.local")
+KILL_WAIT_S = 10.0
+"""Longest stop waits for a SIGKILLed runtime to be gone before it logs that it is not."""
+
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     rundir.write_private(path, json.dumps(data))
@@ -288,13 +291,14 @@ class LocalBackend(Backend):
 
     def stop(self, handles: Sequence[Handle]) -> None:
         live = [h for h in handles if self._signal(h, signal.SIGTERM)]
-        deadline = time.monotonic() + self.options.terminate_grace_s
-        while live and time.monotonic() < deadline:
-            live = [h for h in live if not self._death(h)]
-            if live:
-                time.sleep(0.02)
+        live = self._wait_for_death(live, self.options.terminate_grace_s)
         for handle in live:
             self._signal(handle, signal.SIGKILL)
+        # a SIGKILLed process still takes a moment to go, longer on a loaded machine; a
+        # forked one is not ours to reap (no proc.wait below): stop returns once it is gone
+        for handle in self._wait_for_death(live, KILL_WAIT_S):
+            log.warning("local runtime %s (pid %s) outlived SIGKILL by %.0f s",
+                        handle.instance_id, handle.private["pid"], KILL_WAIT_S)
         for handle in handles:
             with self._pipes_lock:
                 proc = self._children.pop(handle.instance_id, None)
@@ -319,6 +323,15 @@ class LocalBackend(Backend):
             if template is not None:
                 template.close()
                 self._template_record(key[0], template.pid).unlink(missing_ok=True)
+
+    def _wait_for_death(self, live: list[Handle], seconds: float) -> list[Handle]:
+        """The handles still alive after waiting up to `seconds` for them to exit."""
+        deadline = time.monotonic() + seconds
+        while live and time.monotonic() < deadline:
+            live = [h for h in live if not self._death(h)]
+            if live:
+                time.sleep(0.02)
+        return live
 
     def _signal(self, handle: Handle, sig: signal.Signals) -> bool:
         return not self._death(handle) and signal_group(int(handle.private["pid"]), sig)

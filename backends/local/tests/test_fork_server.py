@@ -134,6 +134,22 @@ def test_a_forked_instance_is_a_runtime_in_every_way(tmp_path: Path,
     assert template_pids(tmp_path) == []
 
 
+def test_a_stop_right_after_place_leaves_no_process(backend: LocalBackend) -> None:
+    """A run that ends while its instances are being placed stops them before they are
+    ready. The fork's reply waits for the child's own session, so the stop's signal to
+    its group reaches it (before, on a loaded machine, a stop could find no group yet,
+    take the child for gone and leave it running)."""
+    for _ in range(5):
+        handles = backend.place([contract_spec(backend) for _ in range(2)])
+        for handle in handles:
+            pid = int(handle.private["pid"])
+            assert "start_time" in handle.private, "forked, not spawned"
+            assert os.getsid(pid) == pid, "it leads its own session once place returns"
+        backend.stop(handles)
+        for handle in handles:
+            assert not process_is(int(handle.private["pid"]), handle.private["start_time"])
+
+
 DRIVER = textwrap.dedent("""
     import json, sys, time
     from pathlib import Path
