@@ -351,13 +351,14 @@ def plot_actors(case: Case, results: dict[str, list[SimResult]], out_dir: Path) 
                  out_dir / f"paper-fig5-{case.env_id.replace('/', '_')}-{case.platform}.png")
 
 
-def _save(fig: Any, ax: Any, labels: tuple[str, str], title: str, path: Path) -> Path:
+def _save(fig: Any, ax: Any, labels: tuple[str, str], title: str, path: Path,
+          legend_at: str = "best") -> Path:
     import matplotlib.pyplot as plt
 
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
     ax.set_title(title)
-    ax.legend()
+    ax.legend(loc=legend_at, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -380,13 +381,21 @@ def plot_round_time(env_id: str, cases: list[Case], traces: list[Trace], out_dir
     counts = np.arange(1, cases[0].run.max_actors + 1)
     ax.plot(counts, [workload.round_time(int(n), 0)[0] for n in counts], color="k", lw=1,
             label="simulated, local (the traces' machine)")
+    rng = np.random.default_rng(0)
     for i, case in enumerate(cases):
-        ax.plot(counts, [workload.round_time(int(n), 0, platform=case.pricing.platform)[0]
-                         for n in counts], color=f"C{i}", lw=1.5,
-                label=f"simulated, {case.platform} (warm actors)")
+        platform = case.pricing.platform
+        ax.plot(counts, [workload.round_time(int(n), 0, platform=platform)[0] for n in counts],
+                color=f"C{i}", lw=1.5, label=f"simulated, {case.platform} (warm actors)")
+        # warm rounds differ across clouds only by bandwidth; their cold starts tell them apart
+        cold = [statistics.median(workload.round_time(int(n), int(n), platform=platform,
+                                                      rng=rng)[0] for _ in range(100))
+                for n in counts]
+        ax.plot(counts, cold, color=f"C{i}", lw=1.5, ls="--",
+                label=f"simulated, {case.platform} (every actor cold, median)")
     return _save(fig, ax, ("actors in the round", "round time (s)"),
                  f"{env_id}: round time against actors",
-                 out_dir / f"paper-fig7-{env_id.replace('/', '_')}.png")
+                 out_dir / f"paper-fig7-{env_id.replace('/', '_')}.png",
+                 legend_at="center right")  # between the warm lines and the cold ones
 
 
 # ----------------------------------------------------------------------------- main
