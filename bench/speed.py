@@ -26,10 +26,14 @@ With --stop-at T a run stops at its first evaluation >= T (the time-to-quality
 goal); without it every run takes --steps env steps (the final-quality goal).
 
 Reported per task: per seed and as the median over seeds, the time and env
-steps to the first evaluation >= --threshold, the final and best evaluation, and
-minions' time over each SB3 configuration's (below 1: minions is faster). The
-curves (evaluation against env steps and against time) are written as PNGs to
---plots, the table to bench/README.md between its speed markers (--readme).
+steps to the first evaluation >= --threshold, the final and best evaluation, the
+training return (the mean raw return of the training games that ended since the
+previous evaluation: many games where an evaluation has a few, which is what
+shows learning on Atari) at the first and last evaluation, and minions' time
+over each SB3 configuration's (below 1: minions is faster). The curves
+(evaluation against env steps and against time, training return against env
+steps) are written as PNGs to --plots, the table to bench/README.md between its
+speed markers (--readme).
 
     .venv/bin/pip install -q -e '.[bench]'                 # SB3 2.9.2
     .venv/bin/python bench/speed.py --task hopper --seeds 3 --stop-at 1000 \\
@@ -173,8 +177,12 @@ def sb3_worker(args: argparse.Namespace) -> None:
             super().__init__()
             self.eval_s = 0.0
             self.next_at = args.eval_every
+            self.window: list[float] = []  # training games finished since the last point
 
         def _on_step(self) -> bool:
+            # Monitor sits under the Atari and normalising wrappers: raw returns, whole games
+            self.window += [float(i["episode"]["r"]) for i in self.locals.get("infos", [])
+                            if "episode" in i]
             if self.num_timesteps < self.next_at:
                 return True
             self.next_at += args.eval_every
@@ -186,7 +194,9 @@ def sb3_worker(args: argparse.Namespace) -> None:
             self.eval_s += time.time() - t0
             mean = float(sum(returns) / len(returns))
             curve.append({"env_steps": int(self.num_timesteps), "train_s": train_s,
-                          "eval_mean": mean, "eval_std": _std(returns)})
+                          "eval_mean": mean, "eval_std": _std(returns),
+                          **train_window(self.window)})
+            self.window = []
             return not (args.stop_at is not None and mean >= args.stop_at)
 
     timed = TimedEval()
@@ -194,6 +204,13 @@ def sb3_worker(args: argparse.Namespace) -> None:
     result = {"env_steps": int(model.num_timesteps), "curve": curve, "eval_s": timed.eval_s,
               "torch_threads": torch.get_num_threads(), "n_envs": n_envs}
     print(RESULT_TAG + json.dumps(result), flush=True)
+
+
+def train_window(returns: list[float]) -> dict[str, Any]:
+    """A curve point's training return: the mean raw return of the training episodes
+    that ended since the previous point (many games, where the evaluation has a few)."""
+    return {"train_mean": sum(returns) / len(returns) if returns else None,
+            "train_episodes": len(returns)}
 
 
 def _std(values: Any) -> float:
@@ -269,12 +286,16 @@ def run_minions(variant: str, seed: int, args: argparse.Namespace, runs_root: Pa
     last = metrics[-1]
     # what the run did outside its rounds: spawn, imports, backend start, teardown
     outside = wall - eval_s - (last["elapsed"] - (eval_s - last["eval_time"]))
-    curve, evals_before = [], 0.0
+    curve, evals_before, window = [], 0.0, []
     for m in metrics:
+        if m["reward_mean"] is not None:  # the raw returns of the round's finished episodes
+            window += [m["reward_mean"]] * m["episodes"]
         if m["eval_reward_mean"] is not None:
             curve.append({"env_steps": m["total_env_steps"],
                           "train_s": outside + m["elapsed"] - evals_before,
-                          "eval_mean": m["eval_reward_mean"], "eval_std": m["eval_reward_std"]})
+                          "eval_mean": m["eval_reward_mean"], "eval_std": m["eval_reward_std"],
+                          **train_window(window)})
+            window = []
         evals_before += m["eval_time"]
     return {"config": config.read_text(), "env_steps": last["total_env_steps"], "curve": curve,
             "eval_s": eval_s,
@@ -302,6 +323,7 @@ def score(result: dict[str, Any], threshold: float) -> dict[str, Any]:
             "steps_to_threshold": hit["env_steps"] if hit else None,
             "final_eval": curve[-1]["eval_mean"] if curve else None,
             "best_eval": max((p["eval_mean"] for p in curve), default=None),
+            "train_returns": [p.get("train_mean") for p in curve],
             "env_steps": result["env_steps"], "train_wall_s": result["train_wall_s"]}
 
 
@@ -362,9 +384,16 @@ def summary_rows(results: dict[str, list[dict[str, Any]]], args: argparse.Namesp
             " / ".join(fmt(r["steps_to_threshold"]) for r in runs),
             " / ".join(fmt(r["final_eval"], 0) for r in runs),
             fmt(median([r["final_eval"] for r in runs if r["final_eval"] is not None]), 0),
+            " / ".join(train_change(r) for r in runs),
             " / ".join(f"{r['load_1min_start_end'][0]:.1f}-{r['load_1min_start_end'][1]:.1f}"
                        for r in runs)])
     return rows
+
+
+def train_change(run: dict[str, Any]) -> str:
+    """The training return at the first and the last curve point that has one."""
+    returns = [x for x in run.get("train_returns", []) if x is not None]
+    return f"{returns[0]:.0f} -> {returns[-1]:.0f}" if returns else "-"
 
 
 def ratio_rows(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace
@@ -383,7 +412,8 @@ def ratio_rows(results: dict[str, list[dict[str, Any]]], args: argparse.Namespac
 
 
 HEADER = ["system", "reached", "time to eval >= T (s), per seed", "median (s)",
-          "env steps to T", "final eval", "median final", "load 1-min (start-end)"]
+          "env steps to T", "final eval", "median final",
+          "training return, first -> last point", "load 1-min (start-end)"]
 RATIO_HEADER = ["time ratio", "per seed", "median"]
 
 
@@ -403,7 +433,7 @@ def plot_curves(results: dict[str, list[dict[str, Any]]], title: str, path: Path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     for i, (system, runs) in enumerate(results.items()):
         color = f"C{i}"
         for j, r in enumerate(runs):
@@ -413,10 +443,16 @@ def plot_curves(results: dict[str, list[dict[str, Any]]], title: str, path: Path
             label = system if j == 0 else None
             axes[0].plot(steps, means, color=color, alpha=0.8, label=label)
             axes[1].plot(secs, means, color=color, alpha=0.8, label=label)
-    for ax, xlabel in zip(axes, ("env steps", "wall seconds, evaluations excluded"),
-                          strict=True):
+            trained = [(p["env_steps"], p["train_mean"]) for p in r["curve"]
+                       if p.get("train_mean") is not None]  # absent in older JSON
+            if trained:
+                axes[2].plot(*zip(*trained, strict=True), color=color, alpha=0.8, label=label)
+    for ax, xlabel, ylabel in zip(
+            axes, ("env steps", "wall seconds, evaluations excluded", "env steps"),
+            ("deterministic evaluation return", "deterministic evaluation return",
+             "training return (games since the previous point)"), strict=True):
         ax.set_xlabel(xlabel)
-        ax.set_ylabel("deterministic evaluation return")
+        ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.suptitle(textwrap.fill(title, 110), fontsize=9)
