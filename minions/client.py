@@ -157,8 +157,9 @@ class FunctionClient:
             task.weights = None if cached else weights
             request = serde.sample_request_to_proto(task)
             if request.ByteSize() > MAX_SEND_BYTES:
-                raise WireError(f"policy weights of {request.ByteSize()} bytes exceed the "
-                                f"{MAX_SEND_BYTES}-byte message limit")
+                raise WireError(f"a Sample request of {request.ByteSize()} bytes (the policy "
+                                f"weights and the envs' states) exceeds the {MAX_SEND_BYTES}-"
+                                "byte message limit")
             call = self._stub.Sample(request, timeout=self.call_timeout_s,
                                      metadata=self._metadata)
             self._in_flight = call

@@ -115,6 +115,10 @@ class WorkloadConfig:
     clip_rewards: bool = opt(False, "train on the sign of each reward (Atari); episode returns "
                                     "are reported raw")
     log_std_init: float = opt(0.0, "initial log std of the Gaussian policy (Box actions)")
+    continue_episodes: bool = opt(False, "episodes go on across rounds: an actor returns its "
+                                         "envs' states and the next round's actors restore "
+                                         "them (minions.workload.carry); off, every round "
+                                         "starts new episodes")
     anneal_lr: bool = opt(False, "decay the learning rate linearly from learning_rate in round 1 "
                                  "toward 0 at run.max_rounds (CleanRL's anneal_lr)")
 
@@ -170,12 +174,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "max_grad_norm": 0.5,
     },
     # Atari (ALE/...-v5 or ...NoFrameskip-v4): the CNN, CleanRL's Atari PPO settings
-    # (clipped rewards, 4 epochs of minibatch 256: 4 per 1,024 samples). An actor's envs
-    # restart every round, so CleanRL's 8 envs x 128 steps would end no game inside a round
-    # and train on each game's first 512 frames only; 2 envs x 512 steps (2,048 frames,
-    # random SpaceInvaders games last 300-580 steps) keep an actor's share at 1,024.
+    # (8 envs x 128 steps, clipped rewards, 4 epochs of minibatch 256: 4 per 1,024
+    # samples, the learning rate annealed to 0). Games go on across rounds
+    # (continue_episodes): with every round starting new games, 128 steps would end none
+    # and the policy would never see a game past its first 512 frames.
     "atari": {
-        "num_envs": 2, "steps_per_env": 512, "clip_rewards": True,
+        "num_envs": 8, "steps_per_env": 128, "clip_rewards": True, "continue_episodes": True,
+        "anneal_lr": True,
         "learning_rate": 2.5e-4, "gamma": 0.99, "gae_lambda": 0.95, "clip_coef": 0.1,
         "epochs": 4, "minibatch_size": 256, "ent_coef": 0.01, "vf_coef": 0.5,
         "max_grad_norm": 0.5,

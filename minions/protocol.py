@@ -20,6 +20,8 @@ class SampleTask:
     seed: int
     num_envs: int
     steps_per_env: int
+    env_state: Arrays | None = None
+    """The envs' states to go on from (minions.workload.carry), or None: new episodes."""
 
 
 @dataclass
@@ -35,6 +37,9 @@ class SampleStats:
 class SampleResult:
     rollout: Arrays
     stats: SampleStats
+    env_state: Arrays = field(default_factory=dict)
+    """The envs' states at the end, when the workload continues episodes and the env
+    can be carried; empty otherwise."""
 
 
 @dataclass

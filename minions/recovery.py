@@ -66,6 +66,9 @@ class TrainingState:
     scheduler: dict[str, Any] = field(default_factory=dict)
     elapsed: float = 0.0
     """Wall seconds the run had trained before this checkpoint (over all resumes)."""
+    env_states: list[Arrays] = field(default_factory=list)
+    """The episodes the next round's actors go on from (`continue_episodes`), one
+    actor's envs each."""
 
 
 def _tensors(arrays: Arrays) -> dict[str, torch.Tensor]:
@@ -92,6 +95,7 @@ def save_checkpoint(run_dir: Path, run_id: str, workload_json: str, s: TrainingS
                     "count": s.ret_rms.count},
         "round_state": asdict(s.round_state), "rewards": list(s.rewards),
         "eval_rewards": list(s.eval_rewards), "scheduler": s.scheduler, "elapsed": s.elapsed,
+        "env_states": [_tensors(state) for state in s.env_states],
     }, run_dir / CHECKPOINT)
 
 
@@ -141,6 +145,7 @@ def load_checkpoint(run_dir: Path, workload_json: str) -> TrainingState | None:
         obs_rms=obs_rms, ret_rms=ret_rms, rewards=[float(r) for r in data["rewards"]],
         eval_rewards=[float(r) for r in data.get("eval_rewards", [])],  # older ones: none
         scheduler=dict(data["scheduler"]), elapsed=float(data["elapsed"]),
+        env_states=[_arrays(state) for state in data.get("env_states", [])],  # older: none
     )
 
 

@@ -54,6 +54,7 @@ from minions.wire import (
     MAX_ARRAYS,
     MAX_BATCH_BYTES,
     MAX_CHUNK_RAW_BYTES,
+    MAX_ENV_STATE_BYTES,
     MAX_EXPANSION,
     MAX_NAME_CHARS,
     MAX_WORKLOAD_JSON,
@@ -438,6 +439,7 @@ def sample_request_to_proto(task: SampleTask) -> pb.SampleRequest:
         weights=pb.StateRef(hash=task.weights_hash, cached=task.weights is None),
         weight_arrays=list(arrays_to_chunks(task.weights)) if task.weights is not None else [],
         seed=task.seed, num_envs=task.num_envs, steps_per_env=task.steps_per_env,
+        env_state=list(arrays_to_chunks(task.env_state)) if task.env_state else [],
     )
 
 
@@ -445,16 +447,19 @@ def sample_request_from_proto(request: pb.SampleRequest, max_bytes: int) -> Samp
     weights = None
     if not request.weights.cached:
         weights = assemble(request.weight_arrays, max_bytes)
+    env_state = assemble(request.env_state, max_bytes) if request.env_state else None
     return SampleTask(
         workload=workload_from_json(request.workload_json),
         weights_hash=request.weights.hash, weights=weights, seed=request.seed,
-        num_envs=request.num_envs, steps_per_env=request.steps_per_env,
+        num_envs=request.num_envs, steps_per_env=request.steps_per_env, env_state=env_state,
     )
 
 
 def sample_result_to_stream(result: SampleResult) -> Iterator[pb.SampleChunk]:
     for chunk in arrays_to_chunks(result.rollout):
         yield pb.SampleChunk(array=chunk)
+    for chunk in arrays_to_chunks(result.env_state):
+        yield pb.SampleChunk(env_state=chunk)
     s = result.stats
     yield pb.SampleChunk(stats=pb.SampleStats(
         sample_seconds=s.sample_seconds, setup_seconds=s.setup_seconds, env_steps=s.env_steps,
@@ -464,12 +469,15 @@ def sample_result_to_stream(result: SampleResult) -> Iterator[pb.SampleChunk]:
 
 def sample_result_from_stream(stream: Iterable[pb.SampleChunk], max_bytes: int) -> SampleResult:
     assembler = ArrayAssembler(max_total_bytes=max_bytes)
+    env_state = ArrayAssembler(max_total_bytes=min(max_bytes, MAX_ENV_STATE_BYTES))
     stats: SampleStats | None = None
     for message in stream:
         if stats is not None:
             raise WireError("Sample stream continued after its stats")
         if message.HasField("array"):
             assembler.add(message.array)
+        elif message.HasField("env_state"):
+            env_state.add(message.env_state)
         elif message.HasField("stats"):
             s = message.stats
             stats = SampleStats(s.sample_seconds, s.setup_seconds, s.env_steps,
@@ -478,7 +486,7 @@ def sample_result_from_stream(stream: Iterable[pb.SampleChunk], max_bytes: int) 
             raise WireError("empty Sample chunk")
     if stats is None:
         raise WireError("Sample stream ended without its stats")
-    return SampleResult(assembler.finish(), stats)
+    return SampleResult(assembler.finish(), stats, env_state.finish())
 
 
 def learn_task_to_stream(

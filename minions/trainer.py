@@ -167,6 +167,8 @@ class Collected:
     """The actor phase's result: the finished rollouts, slot order, and its timings."""
 
     results: list[SampleResult]
+    slots: list[int]
+    """The slot of each of `results` (a cancelled straggler's slot has none)."""
     actor_calls: list[float]
     """Each finished actor's call seconds, in the order of `results`."""
     new_actors: int
@@ -217,6 +219,31 @@ class RunTotals:
     total_cost: float
     budget_left: float
     elapsed: float
+
+
+def carry_on(env_states: list[Arrays], collected: Collected, actors: int) -> None:
+    """Set `env_states` to the episodes the next round goes on from: each finished
+    slot's envs as its actor left them, in slot order, then the states that none of
+    this round's `actors` took (kept for a later, larger round). A cancelled
+    straggler's episodes are dropped with its rollout."""
+    env_states[:] = [r.env_state for r in collected.results if r.env_state] \
+        + env_states[actors:]
+
+
+def _warn_if_not_carried(env_id: str) -> None:
+    from minions.workload import carry
+    from minions.workload.envs import make_env
+
+    env = make_env(env_id)
+    try:
+        layer = carry.unsupported(env)
+    finally:
+        env.close()
+    if layer is not None:
+        log.warning("continue_episodes is on, but %s's layer %s cannot be carried between "
+                    "rounds: its episodes restart every round (an env of your own can "
+                    "define minions_state() and minions_restore(state); see "
+                    "minions.workload.carry)", env_id, layer)
 
 
 def round_metrics(r: PlayedRound, totals: RunTotals) -> RoundMetrics:
@@ -322,6 +349,8 @@ class Trainer:
         self.run_dir = Path(run.runs_root) / self.run_id
         self.token = secrets.token_urlsafe(32)
         self.space = describe(config.workload.env_id)  # fails fast on a bad env id
+        if config.workload.continue_episodes:
+            _warn_if_not_carried(config.workload.env_id)
         self.target = run.target if run.target is not None else self.space.reward_threshold
         self.scheduler = scheduler or load_scheduler(run.scheduler, run, self.target,
                                                      config.scheduler_options)
@@ -663,7 +692,7 @@ class Trainer:
             cost_before = ledger.total()
             try:
                 played, s.weights, s.optimizer, s.kl_coef = self._round(
-                    k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef)
+                    k, actors, pool, ledger, s.weights, s.optimizer, s.kl_coef, s.env_states)
             except (BudgetStop, PoolClosedError, FunctionError, LaunchError):
                 if self.watchdog is None or not self.watchdog.fired:
                     raise
@@ -732,13 +761,15 @@ class Trainer:
 
     def _round(
         self, k: int, actors: int, pool: WarmPool, ledger: Ledger, weights: Arrays,
-        optimizer_state: Arrays, kl_coef: float,
+        optimizer_state: Arrays, kl_coef: float, env_states: list[Arrays],
     ) -> tuple[PlayedRound, Arrays, Arrays, float]:
         """Round k: collect rollouts on `actors` actors, pre-warm the next round's, and
         update the policy on the learner. Returns what the round did and the state the
-        next round starts from (its weights carrying the running statistics)."""
+        next round starts from (its weights carrying the running statistics);
+        `env_states` (the episodes carried between rounds) is updated in place."""
         interruptions_before = self.interruptions
-        collected = self._collect(k, actors, pool, ledger, weights)
+        collected = self._collect(k, actors, pool, ledger, weights, env_states)
+        carry_on(env_states, collected, actors)
         if k < self.config.run.max_rounds:
             self._prewarm_next_round(pool, ledger)
         from minions.workload.rollout import concat_rollouts  # torch is loaded by now
@@ -752,7 +783,7 @@ class Trainer:
                 learned.stats.kl_coef)
 
     def _collect(self, k: int, actors: int, pool: WarmPool, ledger: Ledger,
-                 weights: Arrays) -> Collected:
+                 weights: Arrays, env_states: list[Arrays]) -> Collected:
         """The actor phase: start the learner's cold start if none is warm (it overlaps
         this phase), acquire the actors, sample on each (`_sample`) and release them."""
         started = time.perf_counter()
@@ -762,28 +793,31 @@ class Trainer:
         acquired = time.perf_counter()
         cold = sum(1 for w in slots.workers if w is None or w.ready_seconds > 0)
         try:
-            finished = self._sample(k, pool, ledger, slots, weights)
+            finished = self._sample(k, pool, ledger, slots, weights, env_states)
         finally:
             pool.release([w for w in slots.workers if w is not None])
         released = time.perf_counter()
         actor_calls = [w.client.last.call_seconds for slot, _ in finished
                        if (w := slots.workers[slot]) is not None]
         return Collected(
-            results=[r for _, r in finished], actor_calls=actor_calls, new_actors=cold,
+            results=[r for _, r in finished], slots=[slot for slot, _ in finished],
+            actor_calls=actor_calls, new_actors=cold,
             failed_calls=slots.failures, stragglers_cancelled=len(slots.cancelled),
             started=started, acquired=acquired, released=released)
 
     def _sample(self, k: int, pool: WarmPool, ledger: Ledger, slots: Slots,
-                weights: Arrays) -> list[tuple[int, SampleResult]]:
-        """Sample a rollout in every slot at once, each with its own seed, retrying a
-        failed call on a new instance; past the round deadline, cut the stragglers.
+                weights: Arrays, env_states: list[Arrays]) -> list[tuple[int, SampleResult]]:
+        """Sample a rollout in every slot at once, each with its own seed (slot i going
+        on from the episodes of `env_states[i]`, if there is one), retrying a failed
+        call on a new instance; past the round deadline, cut the stragglers.
         Returns the slots that finished, with their results."""
         cfg, run = self.config.workload, self.config.run
         weights_hash = content_hash(weights)
 
         def sample(slot: int) -> SampleResult:
             seed = run.seed * 1_000_003 + k * SEED_STRIDE_ROUND + slot * SEED_STRIDE_ACTOR
-            task = SampleTask(cfg, weights_hash, None, seed, cfg.num_envs, cfg.steps_per_env)
+            task = SampleTask(cfg, weights_hash, None, seed, cfg.num_envs, cfg.steps_per_env,
+                              env_states[slot] if slot < len(env_states) else None)
             return self._with_retries(pool, ledger, slots, slot,
                                       lambda w: w.client.sample(task, weights))
 

@@ -57,6 +57,9 @@ SpaceInvaders 17x; Freeway 13x."""
 EXPANSION_ALLOWANCE = 16 * MiB
 """Bytes a message may hold beyond MAX_EXPANSION x its data, so a run of very
 compressible chunks (black frames) at the start of a message is never refused."""
+MAX_ENV_STATE_BYTES = 256 * MiB
+"""The most bytes a Sample reply's env states may add up to (an Atari env's is about
+100 kB, a MuJoCo env's under 10 kB: 1,024 Atari envs fit)."""
 MAX_WORKLOAD_JSON = 64 << 10
 """The longest workload_json accepted (a real one is under 1 kB)."""
 

@@ -119,7 +119,7 @@ def test_a_message_over_the_limit_is_refused_at_both_ends_and_one_at_it_by_neith
     at, over = padded_task(limit), padded_task(limit + 1)
     client = FunctionClient("wire-test", address, TOKEN, 30.0)
     try:
-        with pytest.raises(WireError, match=f"exceed the {limit}-byte message limit"):
+        with pytest.raises(WireError, match=f"exceeds the {limit}-byte message limit"):
             client.sample(over, over.weights or {})  # the driver refuses to send it
         with pytest.raises(FunctionError, match="INVALID_ARGUMENT: num_envs 0"):
             client.sample(at, at.weights or {})  # sent, read, refused for its contents

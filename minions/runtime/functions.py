@@ -1,9 +1,10 @@
 """What the actor and learner functions compute, free of gRPC.
 
 A warm instance keeps what is safe to reuse between calls: the environments
-(reset and reseeded on every call, so a call's result depends only on its
-request), the policy module, and the last weights or learner state under
-their content hash, so the driver can skip re-sending them.
+(reset and reseeded on every call, then restored to the states the call
+carries, so a call's result depends only on its request), the policy
+module, and the last weights or learner state under their content hash, so
+the driver can skip re-sending them.
 """
 
 from __future__ import annotations
@@ -165,15 +166,18 @@ class ActorFunction:
         load_weights(policy, weights)  # checks names, shapes, dtypes, finite values first
         if task.weights is not None:
             self._weights.put(task.weights_hash, weights)
+        if task.env_state is not None and not cfg.continue_episodes:
+            raise WireError("env_state was sent, but the workload's continue_episodes is off")
         setup = time.perf_counter() - setup_start
         rollout = sample(policy, envs, task.steps_per_env, cfg.gamma, task.seed,
-                         space.action_low, space.action_high)
+                         space.action_low, space.action_high, start=task.env_state,
+                         carry=cfg.continue_episodes)
         stats = SampleStats(
             sample_seconds=rollout.sample_seconds, setup_seconds=setup,
             env_steps=rollout.env_steps, episode_returns=rollout.episode_returns,
             episode_lengths=rollout.episode_lengths,
         )
-        return SampleResult(rollout.arrays, stats)
+        return SampleResult(rollout.arrays, stats, rollout.env_state)
 
     def _vector_env(self, env_id: str, n: int) -> tuple[gym.vector.VectorEnv, SpaceInfo]:
         def make() -> tuple[gym.vector.VectorEnv, SpaceInfo]:

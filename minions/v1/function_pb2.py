@@ -24,41 +24,41 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19minions/v1/function.proto\x12\nminions.v1\"\x96\x01\n\nArrayChunk\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x0e\n\x06offset\x18\x04 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\x12,\n\x0b\x63ompression\x18\x06 \x01(\x0e\x32\x17.minions.v1.Compression\x12\x10\n\x08raw_size\x18\x07 \x01(\x04\"(\n\x08StateRef\x12\x0c\n\x04hash\x18\x01 \x01(\t\x12\x0e\n\x06\x63\x61\x63hed\x18\x02 \x01(\x08\"\xb3\x01\n\rSampleRequest\x12\x15\n\rworkload_json\x18\x01 \x01(\t\x12%\n\x07weights\x18\x02 \x01(\x0b\x32\x14.minions.v1.StateRef\x12-\n\rweight_arrays\x18\x03 \x03(\x0b\x32\x16.minions.v1.ArrayChunk\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\x10\n\x08num_envs\x18\x05 \x01(\r\x12\x15\n\rsteps_per_env\x18\x06 \x01(\r\"\x81\x01\n\x0bSampleStats\x12\x16\n\x0esample_seconds\x18\x01 \x01(\x01\x12\x15\n\rsetup_seconds\x18\x02 \x01(\x01\x12\x11\n\tenv_steps\x18\x03 \x01(\x04\x12\x17\n\x0f\x65pisode_returns\x18\x04 \x03(\x01\x12\x17\n\x0f\x65pisode_lengths\x18\x05 \x03(\x04\"h\n\x0bSampleChunk\x12\'\n\x05\x61rray\x18\x01 \x01(\x0b\x32\x16.minions.v1.ArrayChunkH\x00\x12(\n\x05stats\x18\x02 \x01(\x0b\x32\x17.minions.v1.SampleStatsH\x00\x42\x06\n\x04part\"h\n\x0bLearnHeader\x12\x15\n\rworkload_json\x18\x01 \x01(\t\x12#\n\x05state\x18\x02 \x01(\x0b\x32\x14.minions.v1.StateRef\x12\x0f\n\x07kl_coef\x18\x03 \x01(\x01\x12\x0c\n\x04seed\x18\x04 \x01(\x04\"h\n\nLearnChunk\x12)\n\x06header\x18\x01 \x01(\x0b\x32\x17.minions.v1.LearnHeaderH\x00\x12\'\n\x05\x61rray\x18\x02 \x01(\x0b\x32\x16.minions.v1.ArrayChunkH\x00\x42\x06\n\x04part\"\xf8\x01\n\nLearnStats\x12\x0c\n\x04loss\x18\x01 \x01(\x01\x12\x13\n\x0bpolicy_loss\x18\x02 \x01(\x01\x12\x12\n\nvalue_loss\x18\x03 \x01(\x01\x12\x0f\n\x07\x65ntropy\x18\x04 \x01(\x01\x12\x11\n\tapprox_kl\x18\x05 \x01(\x01\x12\n\n\x02kl\x18\x06 \x01(\x01\x12\x15\n\rclip_fraction\x18\x07 \x01(\x01\x12\x1a\n\x12\x65xplained_variance\x18\x08 \x01(\x01\x12\x0f\n\x07kl_coef\x18\t \x01(\x01\x12\x17\n\x0freceive_seconds\x18\n \x01(\x01\x12\x15\n\rlearn_seconds\x18\x0b \x01(\x01\x12\x0f\n\x07samples\x18\x0c \x01(\x04\"\x80\x01\n\nLearnReply\x12#\n\x05state\x18\x01 \x01(\x0b\x32\x14.minions.v1.StateRef\x12&\n\x06\x61rrays\x18\x02 \x03(\x0b\x32\x16.minions.v1.ArrayChunk\x12%\n\x05stats\x18\x03 \x01(\x0b\x32\x16.minions.v1.LearnStats\"!\n\x0fShutdownRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"\x0f\n\rShutdownReply\")\n\x10\x43onfigureRequest\x12\x15\n\rsettings_json\x18\x01 \x01(\t\"\x1e\n\x0e\x43onfigureReply\x12\x0c\n\x04role\x18\x01 \x01(\t*8\n\x0b\x43ompression\x12\x14\n\x10\x43OMPRESSION_NONE\x10\x00\x12\x13\n\x0f\x43OMPRESSION_LZ4\x10\x01\x32\x90\x02\n\x08\x46unction\x12>\n\x06Sample\x12\x19.minions.v1.SampleRequest\x1a\x17.minions.v1.SampleChunk0\x01\x12\x39\n\x05Learn\x12\x16.minions.v1.LearnChunk\x1a\x16.minions.v1.LearnReply(\x01\x12\x42\n\x08Shutdown\x12\x1b.minions.v1.ShutdownRequest\x1a\x19.minions.v1.ShutdownReply\x12\x45\n\tConfigure\x12\x1c.minions.v1.ConfigureRequest\x1a\x1a.minions.v1.ConfigureReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19minions/v1/function.proto\x12\nminions.v1\"\x96\x01\n\nArrayChunk\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\r\n\x05\x64type\x18\x02 \x01(\t\x12\r\n\x05shape\x18\x03 \x03(\x03\x12\x0e\n\x06offset\x18\x04 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\x12,\n\x0b\x63ompression\x18\x06 \x01(\x0e\x32\x17.minions.v1.Compression\x12\x10\n\x08raw_size\x18\x07 \x01(\x04\"(\n\x08StateRef\x12\x0c\n\x04hash\x18\x01 \x01(\t\x12\x0e\n\x06\x63\x61\x63hed\x18\x02 \x01(\x08\"\xde\x01\n\rSampleRequest\x12\x15\n\rworkload_json\x18\x01 \x01(\t\x12%\n\x07weights\x18\x02 \x01(\x0b\x32\x14.minions.v1.StateRef\x12-\n\rweight_arrays\x18\x03 \x03(\x0b\x32\x16.minions.v1.ArrayChunk\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\x10\n\x08num_envs\x18\x05 \x01(\r\x12\x15\n\rsteps_per_env\x18\x06 \x01(\r\x12)\n\tenv_state\x18\x07 \x03(\x0b\x32\x16.minions.v1.ArrayChunk\"\x81\x01\n\x0bSampleStats\x12\x16\n\x0esample_seconds\x18\x01 \x01(\x01\x12\x15\n\rsetup_seconds\x18\x02 \x01(\x01\x12\x11\n\tenv_steps\x18\x03 \x01(\x04\x12\x17\n\x0f\x65pisode_returns\x18\x04 \x03(\x01\x12\x17\n\x0f\x65pisode_lengths\x18\x05 \x03(\x04\"\x95\x01\n\x0bSampleChunk\x12\'\n\x05\x61rray\x18\x01 \x01(\x0b\x32\x16.minions.v1.ArrayChunkH\x00\x12(\n\x05stats\x18\x02 \x01(\x0b\x32\x17.minions.v1.SampleStatsH\x00\x12+\n\tenv_state\x18\x03 \x01(\x0b\x32\x16.minions.v1.ArrayChunkH\x00\x42\x06\n\x04part\"h\n\x0bLearnHeader\x12\x15\n\rworkload_json\x18\x01 \x01(\t\x12#\n\x05state\x18\x02 \x01(\x0b\x32\x14.minions.v1.StateRef\x12\x0f\n\x07kl_coef\x18\x03 \x01(\x01\x12\x0c\n\x04seed\x18\x04 \x01(\x04\"h\n\nLearnChunk\x12)\n\x06header\x18\x01 \x01(\x0b\x32\x17.minions.v1.LearnHeaderH\x00\x12\'\n\x05\x61rray\x18\x02 \x01(\x0b\x32\x16.minions.v1.ArrayChunkH\x00\x42\x06\n\x04part\"\xf8\x01\n\nLearnStats\x12\x0c\n\x04loss\x18\x01 \x01(\x01\x12\x13\n\x0bpolicy_loss\x18\x02 \x01(\x01\x12\x12\n\nvalue_loss\x18\x03 \x01(\x01\x12\x0f\n\x07\x65ntropy\x18\x04 \x01(\x01\x12\x11\n\tapprox_kl\x18\x05 \x01(\x01\x12\n\n\x02kl\x18\x06 \x01(\x01\x12\x15\n\rclip_fraction\x18\x07 \x01(\x01\x12\x1a\n\x12\x65xplained_variance\x18\x08 \x01(\x01\x12\x0f\n\x07kl_coef\x18\t \x01(\x01\x12\x17\n\x0freceive_seconds\x18\n \x01(\x01\x12\x15\n\rlearn_seconds\x18\x0b \x01(\x01\x12\x0f\n\x07samples\x18\x0c \x01(\x04\"\x80\x01\n\nLearnReply\x12#\n\x05state\x18\x01 \x01(\x0b\x32\x14.minions.v1.StateRef\x12&\n\x06\x61rrays\x18\x02 \x03(\x0b\x32\x16.minions.v1.ArrayChunk\x12%\n\x05stats\x18\x03 \x01(\x0b\x32\x16.minions.v1.LearnStats\"!\n\x0fShutdownRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"\x0f\n\rShutdownReply\")\n\x10\x43onfigureRequest\x12\x15\n\rsettings_json\x18\x01 \x01(\t\"\x1e\n\x0e\x43onfigureReply\x12\x0c\n\x04role\x18\x01 \x01(\t*8\n\x0b\x43ompression\x12\x14\n\x10\x43OMPRESSION_NONE\x10\x00\x12\x13\n\x0f\x43OMPRESSION_LZ4\x10\x01\x32\x90\x02\n\x08\x46unction\x12>\n\x06Sample\x12\x19.minions.v1.SampleRequest\x1a\x17.minions.v1.SampleChunk0\x01\x12\x39\n\x05Learn\x12\x16.minions.v1.LearnChunk\x1a\x16.minions.v1.LearnReply(\x01\x12\x42\n\x08Shutdown\x12\x1b.minions.v1.ShutdownRequest\x1a\x19.minions.v1.ShutdownReply\x12\x45\n\tConfigure\x12\x1c.minions.v1.ConfigureRequest\x1a\x1a.minions.v1.ConfigureReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'minions.v1.function_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_COMPRESSION']._serialized_start=1377
-  _globals['_COMPRESSION']._serialized_end=1433
+  _globals['_COMPRESSION']._serialized_start=1466
+  _globals['_COMPRESSION']._serialized_end=1522
   _globals['_ARRAYCHUNK']._serialized_start=42
   _globals['_ARRAYCHUNK']._serialized_end=192
   _globals['_STATEREF']._serialized_start=194
   _globals['_STATEREF']._serialized_end=234
   _globals['_SAMPLEREQUEST']._serialized_start=237
-  _globals['_SAMPLEREQUEST']._serialized_end=416
-  _globals['_SAMPLESTATS']._serialized_start=419
-  _globals['_SAMPLESTATS']._serialized_end=548
-  _globals['_SAMPLECHUNK']._serialized_start=550
-  _globals['_SAMPLECHUNK']._serialized_end=654
-  _globals['_LEARNHEADER']._serialized_start=656
-  _globals['_LEARNHEADER']._serialized_end=760
-  _globals['_LEARNCHUNK']._serialized_start=762
-  _globals['_LEARNCHUNK']._serialized_end=866
-  _globals['_LEARNSTATS']._serialized_start=869
-  _globals['_LEARNSTATS']._serialized_end=1117
-  _globals['_LEARNREPLY']._serialized_start=1120
-  _globals['_LEARNREPLY']._serialized_end=1248
-  _globals['_SHUTDOWNREQUEST']._serialized_start=1250
-  _globals['_SHUTDOWNREQUEST']._serialized_end=1283
-  _globals['_SHUTDOWNREPLY']._serialized_start=1285
-  _globals['_SHUTDOWNREPLY']._serialized_end=1300
-  _globals['_CONFIGUREREQUEST']._serialized_start=1302
-  _globals['_CONFIGUREREQUEST']._serialized_end=1343
-  _globals['_CONFIGUREREPLY']._serialized_start=1345
-  _globals['_CONFIGUREREPLY']._serialized_end=1375
-  _globals['_FUNCTION']._serialized_start=1436
-  _globals['_FUNCTION']._serialized_end=1708
+  _globals['_SAMPLEREQUEST']._serialized_end=459
+  _globals['_SAMPLESTATS']._serialized_start=462
+  _globals['_SAMPLESTATS']._serialized_end=591
+  _globals['_SAMPLECHUNK']._serialized_start=594
+  _globals['_SAMPLECHUNK']._serialized_end=743
+  _globals['_LEARNHEADER']._serialized_start=745
+  _globals['_LEARNHEADER']._serialized_end=849
+  _globals['_LEARNCHUNK']._serialized_start=851
+  _globals['_LEARNCHUNK']._serialized_end=955
+  _globals['_LEARNSTATS']._serialized_start=958
+  _globals['_LEARNSTATS']._serialized_end=1206
+  _globals['_LEARNREPLY']._serialized_start=1209
+  _globals['_LEARNREPLY']._serialized_end=1337
+  _globals['_SHUTDOWNREQUEST']._serialized_start=1339
+  _globals['_SHUTDOWNREQUEST']._serialized_end=1372
+  _globals['_SHUTDOWNREPLY']._serialized_start=1374
+  _globals['_SHUTDOWNREPLY']._serialized_end=1389
+  _globals['_CONFIGUREREQUEST']._serialized_start=1391
+  _globals['_CONFIGUREREQUEST']._serialized_end=1432
+  _globals['_CONFIGUREREPLY']._serialized_start=1434
+  _globals['_CONFIGUREREPLY']._serialized_end=1464
+  _globals['_FUNCTION']._serialized_start=1525
+  _globals['_FUNCTION']._serialized_end=1797
 # @@protoc_insertion_point(module_scope)

@@ -136,6 +136,7 @@ class SampleRequest(_message.Message):
     SEED_FIELD_NUMBER: _builtins.int
     NUM_ENVS_FIELD_NUMBER: _builtins.int
     STEPS_PER_ENV_FIELD_NUMBER: _builtins.int
+    ENV_STATE_FIELD_NUMBER: _builtins.int
     workload_json: _builtins.str
     """minions.config.WorkloadConfig as JSON"""
     seed: _builtins.int
@@ -147,6 +148,13 @@ class SampleRequest(_message.Message):
     def weight_arrays(self) -> _containers.RepeatedCompositeFieldContainer[Global___ArrayChunk]:
         """absent when weights.cached"""
 
+    @_builtins.property
+    def env_state(self) -> _containers.RepeatedCompositeFieldContainer[Global___ArrayChunk]:
+        """With the workload's continue_episodes on: the states of the envs to go on
+        from, as the previous round's actor returned them (SampleChunk.env_state);
+        absent: the call starts new episodes.
+        """
+
     def __init__(
         self,
         *,
@@ -156,10 +164,11 @@ class SampleRequest(_message.Message):
         seed: _builtins.int = ...,
         num_envs: _builtins.int = ...,
         steps_per_env: _builtins.int = ...,
+        env_state: _abc.Iterable[Global___ArrayChunk] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["weights", b"weights"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["num_envs", b"num_envs", "seed", b"seed", "steps_per_env", b"steps_per_env", "weight_arrays", b"weight_arrays", "weights", b"weights", "workload_json", b"workload_json"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["env_state", b"env_state", "num_envs", b"num_envs", "seed", b"seed", "steps_per_env", b"steps_per_env", "weight_arrays", b"weight_arrays", "weights", b"weights", "workload_json", b"workload_json"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -206,23 +215,32 @@ class SampleChunk(_message.Message):
 
     ARRAY_FIELD_NUMBER: _builtins.int
     STATS_FIELD_NUMBER: _builtins.int
+    ENV_STATE_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def array(self) -> Global___ArrayChunk: ...
     @_builtins.property
     def stats(self) -> Global___SampleStats:
         """always the last message of the stream"""
 
+    @_builtins.property
+    def env_state(self) -> Global___ArrayChunk:
+        """The envs' states at the end of the rollout, arrays named
+        "<env index>/<part>" (continue_episodes on and an env that can be
+        carried); the driver sends them back unchanged in a later SampleRequest.
+        """
+
     def __init__(
         self,
         *,
         array: Global___ArrayChunk | None = ...,
         stats: Global___SampleStats | None = ...,
+        env_state: Global___ArrayChunk | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["array", b"array", "part", b"part", "stats", b"stats"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["array", b"array", "env_state", b"env_state", "part", b"part", "stats", b"stats"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["array", b"array", "part", b"part", "stats", b"stats"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["array", b"array", "env_state", b"env_state", "part", b"part", "stats", b"stats"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
-    _WhichOneofReturnType_part: _TypeAlias = _typing.Literal["array", "stats"]  # noqa: Y015
+    _WhichOneofReturnType_part: _TypeAlias = _typing.Literal["array", "stats", "env_state"]  # noqa: Y015
     _WhichOneofArgType_part: _TypeAlias = _typing.Literal["part", b"part"]  # noqa: Y015
     def WhichOneof(self, oneof_group: _WhichOneofArgType_part) -> _WhichOneofReturnType_part | None: ...
 

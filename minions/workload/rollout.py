@@ -1,7 +1,9 @@
 """Actor side: step a vector of environments with batched policy inference.
 
-A rollout is stateless: new environments, seeded, stepped `steps` times
-each. Rewards stay raw; a time-limit truncation adds `gamma * V(final_obs)`
+A rollout depends only on its arguments: the envs are reset with its seed
+and, when `start` carries the envs' states from the previous round
+(minions.workload.carry), restored to them, then stepped `steps` times each.
+Rewards stay raw; a time-limit truncation adds `gamma * V(final_obs)`
 in `bootstrap` (in the value's units), which the learner adds to the
 (scaled) reward so it can treat every episode end alike.
 """
@@ -14,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from minions.workload import carry as carry_state
 from minions.workload.policy import LOG_2PI, ActorCritic
 
 ROLLOUT_KEYS = ("obs", "actions", "logp", "values", "rewards", "bootstrap", "dones",
@@ -28,6 +31,8 @@ class Rollout:
     episode_returns: list[float] = field(default_factory=list)
     episode_lengths: list[int] = field(default_factory=list)
     sample_seconds: float = 0.0
+    env_state: dict[str, np.ndarray] = field(default_factory=dict)
+    """The envs' states at the end (`carry=True` and envs that can be carried), else empty."""
 
     @property
     def env_steps(self) -> int:
@@ -47,6 +52,8 @@ def sample(
     seed: int,
     action_low: np.ndarray | None = None,
     action_high: np.ndarray | None = None,
+    start: dict[str, np.ndarray] | None = None,
+    carry: bool = False,
 ) -> Rollout:
     """Collect `steps` transitions from every env of `envs` (a gymnasium vector env).
 
@@ -58,11 +65,19 @@ def sample(
     from one batched forward over all the rollout's observations. Only a
     truncation (rare) runs the critic inside the loop, for its bootstrap.
     Runs in inference mode; only numpy arrays leave it.
+
+    `start`: the envs' states to go on from (`carry.snapshot`), episodes' running
+    returns and lengths included, so a finished episode reports its whole return.
+    `carry`: return the envs' states at the end, for the next round's `start`.
     """
-    start = time.perf_counter()
+    started = time.perf_counter()
     rng = np.random.default_rng(seed)
     obs, _ = envs.reset(seed=seed)  # type: ignore[attr-defined]
     n = obs.shape[0]
+    running_return = np.zeros(n, dtype=np.float64)
+    running_length = np.zeros(n, dtype=np.int64)
+    if start is not None:
+        obs, running_return, running_length = carry_state.restore(envs, obs, start)  # type: ignore[arg-type]
     discrete = policy.discrete
     # frames stay uint8 (a quarter of the bytes, and the CNN scales them itself)
     obs_buf = np.zeros((steps, *obs.shape), dtype=np.uint8 if policy.image else np.float32)
@@ -77,8 +92,6 @@ def sample(
     rew_buf = np.zeros((steps, n), dtype=np.float32)
     boot_buf = np.zeros((steps, n), dtype=np.float32)
     done_buf = np.zeros((steps, n), dtype=np.bool_)
-    running_return = np.zeros(n, dtype=np.float64)
-    running_length = np.zeros(n, dtype=np.int64)
     returns: list[float] = []
     lengths: list[int] = []
 
@@ -124,7 +137,9 @@ def sample(
         "values": _values(policy, obs_buf), "rewards": rew_buf, "bootstrap": boot_buf,
         "dones": done_buf, "last_values": last_values.astype(np.float32),
     }
-    return Rollout(arrays, returns, lengths, time.perf_counter() - start)
+    env_state = (carry_state.snapshot(envs, obs, running_return, running_length)  # type: ignore[arg-type]
+                 if carry else {})
+    return Rollout(arrays, returns, lengths, time.perf_counter() - started, env_state)
 
 
 def _log_softmax(logits: np.ndarray) -> np.ndarray:
