@@ -520,6 +520,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                         help="keep minions run folders and logs here (default: a temp folder)")
     parser.add_argument("--out", default=None, help="write the results as JSON to this path")
     parser.add_argument("--plots", default=None, help="write the curves as PNG to this folder")
+    parser.add_argument("--label", default="",
+                        help="added to the README section's and the PNG's name, so a run of "
+                             "other settings does not replace an earlier one")
     parser.add_argument("--readme", action="store_true",
                         help="write the table into bench/README.md between its speed markers")
     parser.add_argument("--table-from", default=None, metavar="JSON",
@@ -646,6 +649,8 @@ def finish(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace) -
                                            if not k.startswith("sb3_worker")},
                               "results": results})
     key = f"{args.task}-{'to' + format(args.stop_at, 'g') if args.stop_at else args.steps}"
+    if args.label:
+        key += f"-{args.label}"
     if args.plots:
         plot_curves(results, title, Path(args.plots) / f"speed-{key}.png")
     if args.readme:
