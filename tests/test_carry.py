@@ -189,11 +189,12 @@ def _with(name: str, value: np.ndarray) -> Callable[[dict[str, np.ndarray]], Non
 
 
 @pytest.mark.parametrize(("change", "message"), [
-    (_with("2/obs", np.zeros(4, np.float32)), r"not named <env 0\.\.1>/<part>"),
-    (_with("0/extra", np.zeros(1)), r"unknown \['extra'\]"),
+    (_with("2/obs", np.zeros(4, np.float32)), r"not named <env 0\.\.1>/<part> \(the call has "
+                                              r"2 envs\)"),
+    (_with("0/extra", np.zeros(1)), r"lacks \[\] and has 1 parts this env does not have"),
     (lambda s: s.pop("1/classic.state"), r"env 1 lacks \['classic.state'\]"),
-    (_with("0/obs", np.zeros(5, np.float32)), r"0/obs is shaped \(5,\), this env's is \(4,\)"),
-    (_with("0/obs", np.zeros(4, np.uint8)), "0/obs is uint8, this env's is float32"),
+    (_with("0/obs", np.zeros(5, np.float32)), r"0/obs is not shaped \(4,\) \(this env's\)"),
+    (_with("0/obs", np.zeros(4, np.uint8)), r"0/obs is not float32 \(this env's\)"),
     (_with("0/classic.state", np.full(4, np.nan)), "classic.state holds NaN"),
     (_with("1/time_limit.elapsed", np.array(500, np.int64)), r"outside 0\.\.499"),
     (_with("0/length", np.array(-1, np.int64)), "length must be >= 0"),
@@ -229,8 +230,9 @@ def test_a_users_env_may_refuse_its_state() -> None:
         state = carry.snapshot(envs, obs, np.zeros(1), np.zeros(1, np.int64))
         state["0/user.t"] = np.array(99, np.int64)
         with pytest.raises(WireError, match=r"CountingEnv.minions_restore refused it "
-                                            r"\(ValueError: t 99 is outside 0\.\.49\)"):
+                                            r"\(ValueError; the function's log has") as refused:
             carry.restore(envs, obs, state)
+        assert "99" not in str(refused.value)  # the request's value is not echoed
     finally:
         envs.close()
 

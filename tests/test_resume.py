@@ -28,7 +28,9 @@ from minions_local.config import ACI_LINUX_EAST_US as PRICES
 from tests.conftest import run_instance_ids, runtime_pids
 
 RUN = ("--max-rounds", "3", "--actors", "2", "--target", "1000", "--steps-per-env", "256",
-       "--scheduler", "adapt", "--max-actors", "3", "--normalize-obs", "--scale-rewards")
+       "--scheduler", "adapt", "--max-actors", "3", "--normalize-obs", "--scale-rewards",
+       "--continue-episodes")
+"""Episodes carried across rounds too: the resumed run must go on from the checkpoint's."""
 
 
 def wait_for_rounds(run_dir: Path, rounds: int, log: Path, timeout_s: float = 300) -> None:
@@ -88,7 +90,9 @@ def _state(round_: int) -> TrainingState:
         optimizer={"o": np.zeros(2, np.float32)}, kl_coef=0.2,
         round_state=RoundState(round_, 0.1, 5.0, 0.01, 1.0, 2.0, 3.0, 0.9, 8),
         obs_rms=RunningMeanStd((3,)), ret_rms=RunningMeanStd(()), rewards=[1.0, 2.0],
-        scheduler={"rewards": [1.0]}, elapsed=4.5)
+        scheduler={"rewards": [1.0]}, elapsed=4.5,
+        env_states=[{"0/obs": np.full(4, round_, np.float32), "0/ale.state":
+                     np.arange(5, dtype=np.uint8), "0/length": np.array(7, np.int64)}])
 
 
 def test_checkpoint_round_trip_and_version_refusal(tmp_path: Path) -> None:
@@ -97,6 +101,9 @@ def test_checkpoint_round_trip_and_version_refusal(tmp_path: Path) -> None:
     assert back is not None and back.round == 2 and back.scheduler == {"rewards": [1.0]}
     assert back.round_state == _state(2).round_state and back.elapsed == 4.5
     np.testing.assert_array_equal(back.weights["w"], np.full(3, 2, np.float32))
+    [state] = back.env_states
+    assert {k: (v.dtype, v.tolist()) for k, v in state.items()} == \
+        {k: (v.dtype, v.tolist()) for k, v in _state(2).env_states[0].items()}
     with pytest.raises(RecoveryError, match="another workload"):
         load_checkpoint(tmp_path, '{"env_id": "x"}')
     data = torch.load(tmp_path / CHECKPOINT, weights_only=True)

@@ -160,3 +160,31 @@ def test_sampling_clips_actions_to_the_box_and_keeps_the_raw_ones() -> None:
     envs.close()
     assert np.abs(rollout.arrays["actions"]).max() > 1.0  # PPO needs the unclipped sample
     assert max(np.abs(a).max() for a in seen) <= 1.0
+
+
+@pytest.mark.slow
+def test_episodes_go_on_across_rounds_through_the_runtime(tmp_path: Path) -> None:
+    """CartPole in rounds of 8 steps per env: with the episodes restarting every round no
+    return can pass 8; carried, whole random episodes (about 22 steps) end in later
+    rounds, and the checkpoint holds the states the next round would go on from."""
+    run_args = {"max_rounds": 5, "actors": 2}
+    workload = {"env_id": "CartPole-v1", "num_envs": 2, "steps_per_env": 8, "epochs": 1}
+    _, restarted = run(tmp_path, "restart", run_args, workload)
+    assert max(m["reward_mean"] or 0.0 for m in restarted) <= 8.0
+    _, carried = run(tmp_path, "carry", run_args, {**workload, "continue_episodes": True})
+    assert max(m["reward_mean"] or 0.0 for m in carried) > 8.0
+    checkpoint = torch.load(tmp_path / "carry" / "checkpoint.pt", weights_only=True)
+    assert [sorted(s) for s in checkpoint["env_states"]] == [
+        ["0/classic.state", "0/length", "0/obs", "0/return", "0/time_limit.elapsed",
+         "1/classic.state", "1/length", "1/obs", "1/return", "1/time_limit.elapsed"]] * 2
+
+
+def test_an_env_that_cannot_be_carried_is_named_and_restarts(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level("WARNING", logger="minions.trainer"):
+        _, metrics = run(tmp_path, "u", {"max_rounds": 1, "actors": 1},
+                               {"env_id": "tests.user_envs:MatchSign", "num_envs": 2,
+                                "steps_per_env": 8, "epochs": 1, "continue_episodes": True})
+    assert "tests.user_envs:MatchSign's layer MatchSign cannot be carried" in caplog.text
+    assert metrics[0]["env_steps"] == 16
+    assert torch.load(tmp_path / "u" / "checkpoint.pt", weights_only=True)["env_states"] == []

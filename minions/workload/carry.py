@@ -34,6 +34,7 @@ call's result still depends only on its request.
 from __future__ import annotations
 
 import collections
+import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -42,6 +43,8 @@ import gymnasium as gym
 import numpy as np
 
 from minions.errors import WireError
+
+log = logging.getLogger("minions.carry")
 
 Arrays = dict[str, np.ndarray]
 EPISODE_PARTS = ("obs", "return", "length")
@@ -78,7 +81,7 @@ def _save_time_limit(layer: Any) -> Arrays:
 def _load_time_limit(layer: Any, parts: Mapping[str, np.ndarray]) -> None:
     elapsed = int(parts["elapsed"])
     if not 0 <= elapsed < layer._max_episode_steps:
-        raise WireError(f"env_state time_limit.elapsed {elapsed} is outside "
+        raise WireError(f"env_state time_limit.elapsed is outside "
                         f"0..{layer._max_episode_steps - 1} (the env's max_episode_steps)")
     layer._elapsed_steps = elapsed
 
@@ -162,9 +165,10 @@ def _save_users(env: Any) -> Arrays:
 def _load_users(env: Any, parts: Mapping[str, np.ndarray]) -> None:
     try:
         env.minions_restore(dict(parts))
-    except Exception as exc:
+    except Exception as exc:  # its words may hold the request's values: logged, not sent
+        log.warning("%s.minions_restore refused a state: %r", type(env).__name__, exc)
         raise WireError(f"env_state: {type(env).__name__}.minions_restore refused it "
-                        f"({type(exc).__name__}: {exc})") from None
+                        f"({type(exc).__name__}; the function's log has its message)") from None
 
 
 def _finite(name: str, array: np.ndarray) -> None:
@@ -250,7 +254,8 @@ def restore(envs: gym.vector.SyncVectorEnv, obs: np.ndarray, state: Mapping[str,
     for name, array in state.items():
         index, _, part = name.partition("/")
         if not (index.isdigit() and int(index) < n and part):
-            raise WireError(f"env_state array {name!r} is not named <env 0..{n - 1}>/<part>")
+            raise WireError(f"env_state holds an array not named <env 0..{n - 1}>/<part> "
+                            f"(the call has {n} envs)")
         by_env[int(index)][part] = array
     obs = np.array(obs)
     returns, lengths = np.zeros(n, np.float64), np.zeros(n, np.int64)
@@ -273,21 +278,20 @@ def restore(envs: gym.vector.SyncVectorEnv, obs: np.ndarray, state: Mapping[str,
 
 def _check_parts(i: int, parts: Mapping[str, np.ndarray], own: Mapping[str, Any]) -> None:
     """Refuse parts that differ from this env's own snapshot in name, kind or shape."""
-    missing, extra = sorted(set(own) - set(parts)), sorted(set(parts) - set(own))
+    missing, extra = sorted(set(own) - set(parts)), len(set(parts) - set(own))
     if missing or extra:
-        raise WireError(f"env_state of env {i} lacks {missing} and has unknown {extra}: "
-                        "it was taken from another env")
+        raise WireError(f"env_state of env {i} lacks {missing} and has {extra} parts this "
+                        f"env does not have ({sorted(own)}): it was taken from another env")
     for name, mine in own.items():
         mine, theirs = np.asarray(mine), parts[name]
         if theirs.dtype != mine.dtype:
-            raise WireError(f"env_state {i}/{name} is {theirs.dtype}, this env's is {mine.dtype}")
+            raise WireError(f"env_state {i}/{name} is not {mine.dtype} (this env's)")
         if name in VARIABLE_SIZE:
             if theirs.ndim != 1 or theirs.nbytes > MAX_VARIABLE_BYTES:
                 raise WireError(f"env_state {i}/{name} must be 1-D and at most "
                                 f"{MAX_VARIABLE_BYTES} bytes")
         elif theirs.shape != mine.shape:
-            raise WireError(f"env_state {i}/{name} is shaped {theirs.shape}, "
-                            f"this env's is {mine.shape}")
+            raise WireError(f"env_state {i}/{name} is not shaped {mine.shape} (this env's)")
 
 
 def _restore_frames(env: gym.Env, obs: np.ndarray) -> None:
