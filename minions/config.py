@@ -115,6 +115,9 @@ class WorkloadConfig:
     clip_rewards: bool = opt(False, "train on the sign of each reward (Atari); episode returns "
                                     "are reported raw")
     log_std_init: float = opt(0.0, "initial log std of the Gaussian policy (Box actions)")
+    terminal_on_life_loss: bool = opt(False, "a lost life ends the learner's returns, the game "
+                                             "going on (Atari: SB3's and CleanRL's "
+                                             "EpisodicLifeEnv); scores stay whole games'")
     continue_episodes: bool = opt(False, "episodes go on across rounds: an actor returns its "
                                          "envs' states and the next round's actors restore "
                                          "them (minions.workload.carry); off, every round "
@@ -175,12 +178,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # Atari (ALE/...-v5 or ...NoFrameskip-v4): the CNN, CleanRL's Atari PPO settings
     # (8 envs x 128 steps, clipped rewards, 4 epochs of minibatch 256: 4 per 1,024
-    # samples, the learning rate annealed to 0). Games go on across rounds
+    # samples, the learning rate annealed to 0, a lost life terminal for the learner
+    # as EpisodicLifeEnv makes it). Games go on across rounds
     # (continue_episodes): with every round starting new games, 128 steps would end none
     # and the policy would never see a game past its first 512 frames.
     "atari": {
         "num_envs": 8, "steps_per_env": 128, "clip_rewards": True, "continue_episodes": True,
-        "anneal_lr": True,
+        "anneal_lr": True, "terminal_on_life_loss": True,
         "learning_rate": 2.5e-4, "gamma": 0.99, "gae_lambda": 0.95, "clip_coef": 0.1,
         "epochs": 4, "minibatch_size": 256, "ent_coef": 0.01, "vf_coef": 0.5,
         "max_grad_norm": 0.5,

@@ -824,9 +824,23 @@ class Trainer:
         actors = len(slots.workers)
         with ThreadPoolExecutor(max_workers=actors) as executor:
             futures = [executor.submit(sample, slot) for slot in range(actors)]
-            self._cut_stragglers(futures, slots)
+            try:
+                self._cut_stragglers(futures, slots)
+            except BaseException:
+                # a Ctrl-C or SIGTERM: the executor's exit waits for every thread, so
+                # cancel their calls rather than wait out the round
+                self._cancel_all(slots)
+                raise
             return [(slot, f.result()) for slot, f in enumerate(futures)
                     if slot not in slots.cancelled]
+
+    @staticmethod
+    def _cancel_all(slots: Slots) -> None:
+        """Cancel every slot's Sample call in flight; none is retried."""
+        for slot, worker in enumerate(slots.workers):
+            slots.cancelled.add(slot)
+            if worker is not None:
+                worker.client.cancel()
 
     def _update(self, k: int, batch: Arrays, pool: WarmPool, ledger: Ledger, weights: Arrays,
                 optimizer_state: Arrays, kl_coef: float) -> Updated:

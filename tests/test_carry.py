@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from minions import serde
 from minions.config import WorkloadConfig
@@ -256,3 +257,24 @@ def test_an_env_with_an_unknown_layer_is_not_carried_and_says_which() -> None:
     inner = gym.wrappers.FrameStackObservation(gym.make("CartPole-v1"), 2)
     assert carry.unsupported(gym.wrappers.TimeLimit(inner, 10)) \
         == "FrameStackObservation (carried only as the outermost wrapper)"
+
+
+def test_a_lost_life_ends_the_learners_return_but_not_the_game() -> None:
+    """The same seeded rollout with and without terminal_on_life_loss: identical but for
+    the extra dones at the steps that lost a life; the reported score is the whole
+    game's either way."""
+    envs = make_vector_env("BreakoutNoFrameskip-v4", 1)  # near-random games: 140-200 steps
+    policy = ActorCritic(space_info(envs.envs[0], "atari"), (8,), False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one env's small forwards: a second thread only waits
+    try:
+        plain = sample(policy, envs, 300, 0.99, seed=4)
+        lives = sample(policy, envs, 300, 0.99, seed=4, terminal_on_life_loss=True)
+    finally:
+        torch.set_num_threads(threads)
+        envs.close()
+    assert plain.episode_returns and lives.episode_returns == plain.episode_returns
+    np.testing.assert_array_equal(lives.arrays["rewards"], plain.arrays["rewards"])
+    extra = lives.arrays["dones"] & ~plain.arrays["dones"]
+    assert not (plain.arrays["dones"] & ~lives.arrays["dones"]).any()
+    assert extra.sum() >= 4 * len(plain.episode_returns)  # 5 lives a game: 4 lost before its end

@@ -129,3 +129,30 @@ def test_ctrl_c_early_in_a_deploy_exits_130_and_leaves_nothing(tmp_path: Path,
     assert "Traceback" not in err and "AttributeError" not in err, err[-3000:]
     assert runtime_pids(run_instance_ids(run_dir)) == []
     assert not list(run_dir.glob("instances/*.json"))
+
+
+@pytest.mark.slow
+def test_a_sigterm_mid_round_cancels_the_actors_calls_instead_of_waiting_them_out(
+        tmp_path: Path) -> None:
+    """Each actor samples 1M CartPole steps (more than a minute here); a SIGTERM once
+    they are at it ends the run long before that: the calls in flight are cancelled,
+    not waited for, and nothing is left running."""
+    run_dir = tmp_path / "runs" / "long"
+    proc = subprocess.Popen([*DEPLOY, "--runs-root", str(tmp_path / "runs"), "--run-name",
+                             "long", "--actors", "2", "--num-envs", "1", "--steps-per-env",
+                             "1000000", "--max-rounds", "1"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    ledger = run_dir / "ledger-open.jsonl"
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline and not (
+            ledger.exists() and len(ledger.read_text().splitlines()) >= 2):
+        time.sleep(0.05)
+    time.sleep(5)  # the actors are ready and sampling
+    assert proc.poll() is None, "the run ended before the signal"
+    signalled = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    took = time.monotonic() - signalled
+    assert proc.returncode == 130, err[-3000:]
+    assert took < 30, f"the driver took {took:.0f} s to stop: it waited for the round"
+    assert runtime_pids(run_instance_ids(run_dir)) == []

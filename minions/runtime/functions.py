@@ -171,7 +171,8 @@ class ActorFunction:
         setup = time.perf_counter() - setup_start
         rollout = sample(policy, envs, task.steps_per_env, cfg.gamma, task.seed,
                          space.action_low, space.action_high, start=task.env_state,
-                         carry=cfg.continue_episodes)
+                         carry=cfg.continue_episodes,
+                         terminal_on_life_loss=cfg.terminal_on_life_loss)
         stats = SampleStats(
             sample_seconds=rollout.sample_seconds, setup_seconds=setup,
             env_steps=rollout.env_steps, episode_returns=rollout.episode_returns,

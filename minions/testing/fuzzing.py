@@ -64,8 +64,12 @@ def raw_call(channel: grpc.Channel, method: str, body: bytes | Sequence[bytes],
 
 _SMALL_WORKLOAD = WorkloadConfig(hidden_sizes=(8,), num_envs=2, steps_per_env=8).to_json()
 
+_CARRYING_WORKLOAD = WorkloadConfig(hidden_sizes=(8,), num_envs=2, steps_per_env=8,
+                                    continue_episodes=True).to_json()
+
 _workload_json = st.one_of(
     st.just(_SMALL_WORKLOAD),
+    st.just(_CARRYING_WORKLOAD),
     st.text(max_size=64),
     st.dictionaries(st.sampled_from(["env_id", "num_envs", "hidden_sizes", "gamma", "x"]),
                     st.one_of(st.integers(-2**40, 2**40), st.text(max_size=8),
@@ -75,7 +79,8 @@ _workload_json = st.one_of(
 
 _array_chunks = st.builds(
     pb.ArrayChunk,
-    name=st.one_of(st.sampled_from(["w/pi.0.weight", "batch/obs", "opt/step", "w/", ""]),
+    name=st.one_of(st.sampled_from(["w/pi.0.weight", "batch/obs", "opt/step", "w/", "",
+                                    "0/obs", "1/classic.state", "0/time_limit.elapsed", "9/"]),
                    st.text(max_size=12)),
     dtype=st.one_of(st.sampled_from(["<f4", "|u1", "<f8", "<i8", "|b1", "O", "<U4", "V8",
                                      ">f4", "xx", ""]), st.text(max_size=6)),
@@ -96,6 +101,7 @@ def sample_requests() -> st.SearchStrategy[bytes]:
         weight_arrays=st.lists(_array_chunks, max_size=4),
         seed=st.integers(0, 2**64 - 1), num_envs=st.integers(0, 2**32 - 1),
         steps_per_env=st.integers(0, 2**32 - 1),
+        env_state=st.lists(_array_chunks, max_size=4),
     ).map(lambda m: m.SerializeToString())
 
 

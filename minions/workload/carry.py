@@ -14,7 +14,8 @@ the next step acts on, the episode's running return and length, and a part per
 layer of the env's wrapper chain that holds state. Known layers:
 
   - gymnasium's TimeLimit (the steps taken), AtariPreprocessing (the two
-    max-pooled screens; lives are read back from the emulator) and
+    max-pooled screens; lives are read back from the emulator, as minions'
+    own LifeLoss reads them) and
     FrameStackObservation (outermost only: its queue is rebuilt from the
     observation); OrderEnforcing and PassiveEnvChecker hold none;
   - as the innermost env: ale-py's games (the emulator, `ALEState.serialize`),
@@ -43,6 +44,7 @@ import gymnasium as gym
 import numpy as np
 
 from minions.errors import WireError
+from minions.workload.envs import LifeLoss
 
 log = logging.getLogger("minions.carry")
 
@@ -181,6 +183,8 @@ WRAPPERS = (
            _save_time_limit, _load_time_limit),
     _Layer("preprocessing", lambda w: isinstance(w, gym.wrappers.AtariPreprocessing),
            _save_preprocessing, _load_preprocessing),
+    _Layer("life_loss", lambda w: isinstance(w, LifeLoss),
+           lambda w: {}, lambda w, parts: setattr(w, "lives", w.unwrapped.ale.lives())),
     # rebuilt from the observation (restore_frames): nothing of its own
     _stateless(gym.wrappers.FrameStackObservation),
     _stateless(gym.wrappers.OrderEnforcing),
@@ -263,7 +267,7 @@ def restore(envs: gym.vector.SyncVectorEnv, obs: np.ndarray, state: Mapping[str,
         parts = by_env[i]
         _check_parts(i, parts, {"obs": obs[i], "return": returns[i], "length": lengths[i],
                                 **_save_env(env)})
-        for handler, layer in _chain(env):
+        for handler, layer in reversed(_chain(env)):  # the env first: wrappers read it
             assert handler is not None
             prefix = f"{handler.name}."
             handler.load(layer, {k[len(prefix):]: v for k, v in parts.items()

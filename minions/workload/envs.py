@@ -30,7 +30,8 @@ load in every function; a container needs it installed in its image.
 
 Atari games (anything whose entry point is ale-py's) get the standard
 preprocessing: no-op starts (up to 30), frame skip 4 with max-pooling,
-84x84 grayscale, and a stack of the last 4 frames, as uint8 (4, 84, 84).
+84x84 grayscale, and a stack of the last 4 frames, as uint8 (4, 84, 84);
+each step's info says whether it lost a life (`LifeLoss`).
 """
 
 from __future__ import annotations
@@ -374,7 +375,32 @@ def _make_atari(spec: gym.envs.registration.EnvSpec, render_mode: str | None = N
     env = gym.wrappers.AtariPreprocessing(
         env, noop_max=ATARI_NOOP_MAX, frame_skip=4, screen_size=ATARI_SCREEN,
         grayscale_obs=True, scale_obs=False)
-    return gym.wrappers.FrameStackObservation(env, ATARI_FRAME_STACK)
+    return gym.wrappers.FrameStackObservation(LifeLoss(env), ATARI_FRAME_STACK)
+
+
+class LifeLoss(gym.Wrapper[Any, Any, Any, Any]):
+    """Says in `info["life_lost"]` whether the step cost the player a life.
+
+    The game goes on (its score is the whole game's); a workload with
+    `terminal_on_life_loss` ends the learner's returns there, as SB3's and
+    CleanRL's EpisodicLifeEnv do by ending the episode.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.lives = 0
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.lives = self.unwrapped.ale.lives()  # type: ignore[attr-defined]
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        lives = self.unwrapped.ale.lives()  # type: ignore[attr-defined]
+        info["life_lost"] = lives < self.lives
+        self.lives = lives
+        return obs, reward, terminated, truncated, info
 
 
 def space_info(env: gym.Env, env_id: str) -> SpaceInfo:

@@ -54,6 +54,7 @@ def sample(
     action_high: np.ndarray | None = None,
     start: dict[str, np.ndarray] | None = None,
     carry: bool = False,
+    terminal_on_life_loss: bool = False,
 ) -> Rollout:
     """Collect `steps` transitions from every env of `envs` (a gymnasium vector env).
 
@@ -69,6 +70,8 @@ def sample(
     `start`: the envs' states to go on from (`carry.snapshot`), episodes' running
     returns and lengths included, so a finished episode reports its whole return.
     `carry`: return the envs' states at the end, for the next round's `start`.
+    `terminal_on_life_loss`: a step whose info says `life_lost` is marked done for
+    the learner (no bootstrap past it); the episode's return and length go on.
     """
     started = time.perf_counter()
     rng = np.random.default_rng(seed)
@@ -110,6 +113,8 @@ def sample(
         rew_buf[t] = reward
         done = terminated | truncated
         done_buf[t] = done
+        if terminal_on_life_loss and "life_lost" in info:
+            done_buf[t] |= info["life_lost"] & info["_life_lost"]
         running_return += reward
         running_length += 1
         if done.any():
