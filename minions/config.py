@@ -115,9 +115,9 @@ class WorkloadConfig:
     clip_rewards: bool = opt(False, "train on the sign of each reward (Atari); episode returns "
                                     "are reported raw")
     log_std_init: float = opt(0.0, "initial log std of the Gaussian policy (Box actions)")
-    terminal_on_life_loss: bool = opt(False, "a lost life ends the learner's returns, the game "
-                                             "going on (Atari: SB3's and CleanRL's "
-                                             "EpisodicLifeEnv); scores stay whole games'")
+    terminal_on_life_loss: bool = opt(False, "a lost life ends the learner's returns while the "
+                                             "game goes on and is scored whole (Atari: SB3's "
+                                             "and CleanRL's EpisodicLifeEnv)")
     continue_episodes: bool = opt(False, "episodes go on across rounds: an actor returns its "
                                          "envs' states and the next round's actors restore "
                                          "them (minions.workload.carry); off, every round "

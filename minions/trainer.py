@@ -167,8 +167,6 @@ class Collected:
     """The actor phase's result: the finished rollouts, slot order, and its timings."""
 
     results: list[SampleResult]
-    slots: list[int]
-    """The slot of each of `results` (a cancelled straggler's slot has none)."""
     actor_calls: list[float]
     """Each finished actor's call seconds, in the order of `results`."""
     new_actors: int
@@ -800,8 +798,7 @@ class Trainer:
         actor_calls = [w.client.last.call_seconds for slot, _ in finished
                        if (w := slots.workers[slot]) is not None]
         return Collected(
-            results=[r for _, r in finished], slots=[slot for slot, _ in finished],
-            actor_calls=actor_calls, new_actors=cold,
+            results=[r for _, r in finished], actor_calls=actor_calls, new_actors=cold,
             failed_calls=slots.failures, stragglers_cancelled=len(slots.cancelled),
             started=started, acquired=acquired, released=released)
 
