@@ -8,6 +8,7 @@ import pytest
 from minions.backend import BackendContext
 from minions.placement import Ready
 from minions.testing.backend_contract import contract_spec, contract_token, start
+from minions.workload import envs as envs_module
 from minions_local import LocalBackend
 
 
@@ -68,3 +69,14 @@ def trained_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     summary = Trainer(config).run()
     assert summary.rounds == 3, summary
     return root / "cp"
+
+
+@pytest.fixture
+def in_process() -> Iterator[None]:
+    """Building an ActorFunction or LearnerFunction makes this process a function's
+    (limit_env_imports: no env module from the working directory); undo that after."""
+    folders = getattr(envs_module, "_FOLDERS", None)
+    saved = getattr(folders, "look_in_cwd", None)
+    yield
+    if saved is not None:
+        folders.look_in_cwd = saved  # type: ignore[union-attr]

@@ -142,7 +142,8 @@ def test_episodes_go_on_across_calls_and_report_their_whole_return() -> None:
         envs.close()
 
 
-def test_the_actor_returns_and_takes_env_states_only_when_the_workload_says_so() -> None:
+def test_the_actor_returns_and_takes_env_states_only_when_the_workload_says_so(
+        in_process: None) -> None:
     cfg = WorkloadConfig(env_id="CartPole-v1", hidden_sizes=(8,))
     actor = ActorFunction()
     policy = ActorCritic(actor._vector_env(cfg.env_id, 2)[1], (8,), False)

@@ -42,7 +42,6 @@ from minions.serde import (
 from minions.testing import kill_resume
 from minions.v1 import function_pb2 as pb
 from minions.v1 import function_pb2_grpc as pb_grpc
-from minions.workload import envs as envs_module
 from minions.workload.envs import SpaceInfo, describe
 from minions.workload.policy import ActorCritic, policy_size
 from minions.workload.ppo import make_optimizer
@@ -204,17 +203,6 @@ def test_the_driver_refuses_huge_hidden_sizes_at_config_time() -> None:
 def sample_task(cfg: WorkloadConfig, num_envs: int = 2) -> tuple[SampleTask, Arrays]:
     w = weights_to_arrays(ActorCritic(describe(cfg.env_id), cfg.hidden_sizes))
     return SampleTask(cfg, content_hash(w), w, 1, num_envs, 4), w
-
-
-@pytest.fixture
-def in_process() -> Iterator[None]:
-    """Building an ActorFunction or LearnerFunction makes this process a function's
-    (limit_env_imports: no env module from the working directory); undo that after."""
-    folders = getattr(envs_module, "_FOLDERS", None)
-    saved = getattr(folders, "look_in_cwd", None)
-    yield
-    if saved is not None:
-        folders.look_in_cwd = saved  # type: ignore[union-attr]
 
 
 def test_an_actor_keeps_a_few_envs_and_policies_and_closes_the_envs_it_drops(
