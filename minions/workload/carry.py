@@ -44,13 +44,11 @@ import gymnasium as gym
 import numpy as np
 
 from minions.errors import WireError
+from minions.protocol import Arrays
 from minions.workload.envs import LifeLoss
 
 log = logging.getLogger("minions.carry")
 
-Arrays = dict[str, np.ndarray]
-EPISODE_PARTS = ("obs", "return", "length")
-"""The parts every carried env has, beside its layers'."""
 VARIABLE_SIZE = ("ale.state",)
 """Parts whose length varies between states (checked for kind, not for shape)."""
 MAX_VARIABLE_BYTES = 1 << 20
@@ -229,6 +227,13 @@ def _save_env(env: gym.Env) -> Arrays:
     return parts
 
 
+def _env_parts(env: gym.Env, obs: np.ndarray, episode_return: float,
+               episode_length: int) -> Arrays:
+    """One env's state: the episode's observation, return and length, then its layers'."""
+    return {"obs": np.array(obs), "return": np.array(episode_return, np.float64),
+            "length": np.array(episode_length, np.int64), **_save_env(env)}
+
+
 def snapshot(envs: gym.vector.SyncVectorEnv, obs: np.ndarray, returns: np.ndarray,
              lengths: np.ndarray) -> Arrays:
     """The state of every env of `envs`, whose last observations are `obs` and whose
@@ -238,8 +243,7 @@ def snapshot(envs: gym.vector.SyncVectorEnv, obs: np.ndarray, returns: np.ndarra
         return {}
     state: Arrays = {}
     for i, env in enumerate(envs.envs):
-        parts = {"obs": np.array(obs[i]), "return": np.array(returns[i], np.float64),
-                 "length": np.array(lengths[i], np.int64), **_save_env(env)}
+        parts = _env_parts(env, obs[i], returns[i], lengths[i])
         state.update({f"{i}/{k}": v for k, v in parts.items()})
     return state
 
@@ -265,8 +269,7 @@ def restore(envs: gym.vector.SyncVectorEnv, obs: np.ndarray, state: Mapping[str,
     returns, lengths = np.zeros(n, np.float64), np.zeros(n, np.int64)
     for i, env in enumerate(envs.envs):
         parts = by_env[i]
-        _check_parts(i, parts, {"obs": obs[i], "return": returns[i], "length": lengths[i],
-                                **_save_env(env)})
+        _check_parts(i, parts, _env_parts(env, obs[i], returns[i], lengths[i]))
         for handler, layer in reversed(_chain(env)):  # the env first: wrappers read it
             assert handler is not None
             prefix = f"{handler.name}."
