@@ -43,6 +43,7 @@ here); for an MLP policy SB3 documents the CPU as PPO's device
     .venv/bin/python bench/paper.py --env Hopper-v5 --backends aws --sim-seeds 50
     .venv/bin/python bench/paper.py --finetune CartPole-v1:Hopper-v5
     .venv/bin/python bench/paper.py --real --readme     # and the real local comparison
+    .venv/bin/python bench/paper.py --only-real --readme  # the real comparison alone
     .venv/bin/python bench/paper.py --quick             # smoke test: 4 seeds, 8 episodes
 
 The simulator is a model: the cloud figures (cold starts, bandwidth, vCPU
@@ -444,6 +445,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--finetune-tolerance", type=float, default=0.02)
     p.add_argument("--real", action="store_true",
                    help="also the real local comparison at I_max 4 (bench/schedulers.py)")
+    p.add_argument("--only-real", action="store_true",
+                   help="only the real local comparison (its own README section)")
     p.add_argument("--real-seeds", type=int, default=3)
     p.add_argument("--out-dir", type=Path, default=Path("runs/bench/paper"))
     p.add_argument("--plots", type=Path, default=None,
@@ -467,12 +470,36 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     args.out_dir.mkdir(parents=True, exist_ok=True)
     args.plots.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Any] = {"bench": "paper", "machine": machine(), "args": vars(args),
+                           "traces": str(args.traces or SHIPPED), "cases": []}
+    if not args.only_real:
+        md, pngs = simulated_tables(args, out)
+        md.append(f"{machine()['time']}; plots: " + ", ".join(
+            f"`{p.relative_to(REPO)}`" if p.is_relative_to(REPO) else f"`{p}`" for p in pngs))
+        if args.readme:
+            update_readme("paper", "\n".join(md))
+    if args.real or args.only_real:
+        real = real_comparison(args)
+        out["real"] = real
+        if args.readme:
+            load = " / ".join(f"{x:.2f}" for x in out["machine"].get("loadavg_1_5_15", []))
+            update_readme("paper-real", "\n".join([
+                "**The same comparison for real, on the local backend at small scale "
+                "(`bench/schedulers.py`: CartPole-v1, I_max 4), beside its simulated "
+                "prediction**", "", "```", real.rstrip("\n"), "```", "",
+                f"{out['machine']['time']} (start); 1/5/15-minute load average at the "
+                f"start {load}"]))
+    write_json(str(args.out_dir / ("paper-real.json" if args.only_real else "paper.json")), out)
+    return 0
+
+
+def simulated_tables(args: argparse.Namespace,
+                     out: dict[str, Any]) -> tuple[list[str], list[Path]]:
+    """Table 2 (and --finetune) in the simulator: the README lines and the PNGs."""
     everything = load_traces(args.traces)
     envs = args.env or sorted({t.env_id for t in everything})
     schedulers = [s for s in args.schedulers.split(",") if s]
     md: list[str] = []
-    out: dict[str, Any] = {"bench": "paper", "machine": machine(), "args": vars(args),
-                           "traces": str(args.traces or SHIPPED), "cases": []}
     pngs: list[Path] = []
     for env_id in envs:
         traces = [t for t in everything if t.env_id == env_id]
@@ -498,18 +525,7 @@ def main(argv: list[str] | None = None) -> int:
         lines = finetune(spec, everything, args)
         out.setdefault("finetune", {})[spec] = lines
         md += [*lines, ""]
-    if args.real:
-        real = real_comparison(args)
-        out["real"] = real
-        md += ["The same comparison for real, on the local backend at small scale "
-               "(`bench/schedulers.py`, beside its simulated prediction):", "", "```", real,
-               "```"]
-    md.append(f"{machine()['time']}; plots: " + ", ".join(
-        f"`{p.relative_to(REPO)}`" if p.is_relative_to(REPO) else f"`{p}`" for p in pngs))
-    write_json(str(args.out_dir / "paper.json"), out)
-    if args.readme:
-        update_readme("paper", "\n".join(md))
-    return 0
+    return md, pngs
 
 
 if __name__ == "__main__":
