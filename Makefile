@@ -75,8 +75,13 @@ browser:
 			"or run make as root, and retry" >&2; exit 1; \
 	fi
 
+# The suite on PYTEST_WORKERS pytest-xdist workers: its tests mostly wait on runtime
+# processes and gRPC (about 0.9 of 2 cores busy), so 2 workers on 2 cores take about
+# half the time of one. Steal work so the longest tests do not end up last on a worker.
+# ARGS="-n 0" runs it in one process.
+PYTEST_WORKERS ?= 2
 test: lint browser
-	$(BIN)/python -m pytest -q $(ARGS)
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal $(ARGS)
 
 protos: setup-dev
 	$(BIN)/python scripts/gen_protos.py
