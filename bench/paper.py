@@ -473,11 +473,10 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, Any] = {"bench": "paper", "machine": machine(), "args": vars(args),
                            "traces": str(args.traces or SHIPPED), "cases": []}
     if not args.only_real:
-        md, pngs = simulated_tables(args, out)
-        md.append(f"{machine()['time']}; plots: " + ", ".join(
-            f"`{p.relative_to(REPO)}`" if p.is_relative_to(REPO) else f"`{p}`" for p in pngs))
+        sections = simulated_tables(args, out)
         if args.readme:
-            update_readme("paper", "\n".join(md))
+            for key, lines in sections:
+                update_readme(key, "\n".join(lines))
     if args.real or args.only_real:
         real = real_comparison(args)
         out["real"] = real
@@ -494,13 +493,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def simulated_tables(args: argparse.Namespace,
-                     out: dict[str, Any]) -> tuple[list[str], list[Path]]:
-    """Table 2 (and --finetune) in the simulator: the README lines and the PNGs."""
+                     out: dict[str, Any]) -> list[tuple[str, list[str]]]:
+    """Table 2 (and --finetune) in the simulator, as README sections: one per task
+    (`paper-ENV`, its plots named under it) and one per fine-tuning pair
+    (`paper-finetune-FROM-TO`), so a task recorded later is added without running
+    the others again."""
     everything = load_traces(args.traces)
     envs = args.env or sorted({t.env_id for t in everything})
     schedulers = [s for s in args.schedulers.split(",") if s]
-    md: list[str] = []
-    pngs: list[Path] = []
+    sections: list[tuple[str, list[str]]] = []
     for env_id in envs:
         traces = [t for t in everything if t.env_id == env_id]
         if not traces:
@@ -508,6 +509,8 @@ def simulated_tables(args: argparse.Namespace,
                              "record --env ENV")
         error = validation_error(traces, args.check_runs)
         cases = [make_case(env_id, b, traces, args) for b in args.backends.split(",") if b]
+        md: list[str] = []
+        pngs: list[Path] = []
         for case in cases:
             model, source = learned_model(case, args) if "minions" in schedulers else (None, "-")
             results = {name: play(case, name, model, args.sim_seeds) for name in schedulers}
@@ -521,11 +524,16 @@ def simulated_tables(args: argparse.Namespace,
                                  "goal_met": goal_line(rows)[1], "validation": error})
             pngs.append(plot_actors(case, results, args.plots))
         pngs.append(plot_round_time(env_id, cases, traces, args.plots))
+        md.append(f"{machine()['time']}; plots: " + ", ".join(
+            f"`{p.relative_to(REPO)}`" if p.is_relative_to(REPO) else f"`{p}`" for p in pngs))
+        sections.append((f"paper-{env_id}", md))
     for spec in args.finetune:
         lines = finetune(spec, everything, args)
         out.setdefault("finetune", {})[spec] = lines
-        md += [*lines, ""]
-    return md, pngs
+        source_env, _, target_env = spec.partition(":")
+        sections.append((f"paper-finetune-{source_env}-{target_env}",
+                         [*lines, "", machine()["time"]]))
+    return sections
 
 
 if __name__ == "__main__":

@@ -235,16 +235,18 @@ def test_scheduler_train_plays_a_cloud_platform_and_list_shows_it(tmp_path: Path
 
 
 @pytest.mark.parametrize("backend", ["local", "azure", "aws"])
-@pytest.mark.parametrize(("env_id", "target"), [("Hopper-v5", 600), ("HalfCheetah-v5", 800)])
+@pytest.mark.parametrize(("env_id", "target", "runs"),
+                         [("Hopper-v5", 600, 9), ("HalfCheetah-v5", 800, 9),
+                          ("Humanoid-v5", 400, 8)])
 def test_plan_forecasts_the_shipped_mujoco_tasks_on_every_backend(
-        env_id: str, target: int, backend: str) -> None:
+        env_id: str, target: int, runs: int, backend: str) -> None:
     code, out = plan("--env", env_id, "--preset", "mujoco", "--target", str(target),
                      "--backend", backend, "--actor-memory-gb", "2", "--max-actors", "32",
                      "--actors", "4", "--json")
     assert code == 0, out
     report = json.loads(out)
     assert report["reached"] > 0.5
-    assert len(report["traces"]["runs"]) == len(load_traces(env_id=env_id)) >= 9
+    assert len(report["traces"]["runs"]) == len(load_traces(env_id=env_id)) == runs
     assert report["platform"] == {"local": "local", "azure": "aci", "aws": "fargate"}[backend]
 
 
@@ -252,7 +254,7 @@ def test_the_shipped_cloud_scale_models_are_listed_with_their_platforms() -> Non
     from minions.scheduling.cli import SHIPPED_MODELS
     from minions.scheduling.model import load_model
 
-    for env_id in ("CartPole-v1", "Hopper-v5", "HalfCheetah-v5"):
+    for env_id in ("CartPole-v1", "Hopper-v5", "HalfCheetah-v5", "Humanoid-v5"):
         for platform in ("aci", "fargate"):
             model = load_model(SHIPPED_MODELS / f"{env_id}-imax32-{platform}.pt")
             assert model.task == env_id and model.max_actors == 32
