@@ -247,6 +247,7 @@ def test_a_cut_round_and_a_stop_say_why(tmp_path: Path) -> None:
     assert "not starting round 1" in stdout
 
 
+@pytest.mark.alone  # $1 a vCPU-second: how far round 1 gets depends on the machine's speed
 def test_the_watchdog_stops_a_hung_round_within_the_budget(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Round 1 measures fast calls; in round 2 the actors' calls hang (in the driver, so

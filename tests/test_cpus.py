@@ -15,6 +15,9 @@ from minions.runtime.cpus import CpuShare
 
 SPIN = [sys.executable, "-c", "while True: pass"]
 
+# the tests read which CPUs the machine's other processes keep busy: nothing else may run
+pytestmark = pytest.mark.alone
+
 
 @pytest.fixture
 def spinner() -> Iterator[subprocess.Popen[bytes]]:

@@ -35,9 +35,11 @@ def test_a_record_without_a_pid_finds_a_process_that_execs_late(tmp_path: Path) 
             [sys.executable, "-c", "import time; time.sleep(60)", instance_id],
             start_new_session=True))
 
-    threading.Thread(target=exec_late).start()
+    starter = threading.Thread(target=exec_late)
+    starter.start()
     try:
         [found] = backend.find("rec")
+        starter.join()  # find may see the child before Popen has returned it to the thread
         assert found.instance_id == instance_id
         assert found.private["pid"] == spawned[0].pid
         backend.stop([found])
