@@ -1,8 +1,8 @@
 """Where a learner's update time goes: torch threads on a shared machine, and minibatch size.
 
-Two measurements, each of the real `minions.workload.ppo.ppo_update` in its own
-subprocess (torch's thread pool is set once per process), one after the
-other, with the 1-minute load average printed before each:
+Three measurements, each in its own subprocess (torch's thread pool is set
+once per process), one after the other, with the 1-minute load average
+printed before each:
 
   threads   a CartPole-sized update (4 actors x 4 envs x 512 steps, the
             default preset: 4 epochs of minibatch 512) on 1 and on 2 torch
@@ -12,13 +12,19 @@ other, with the 1-minute load average printed before each:
   minibatch a Hopper-sized update (--preset mujoco: 4 x 1024 steps, 10
             epochs) at minibatch 64 and 256, each on 1 and 2 threads.
             `--profile` adds torch's profiler table for minibatch 64.
+  optimizer one optimizer step (clip the gradients' norm, then Adam) on the
+            2 x 64 Hopper policy (bench/speed.py's minions-fast), 1 thread:
+            torch.optim.Adam(fused=True) + clip_grad_norm_ over the parameters,
+            against minions.workload.flat_adam.FlatAdam (what ppo_update uses),
+            interleaved, --repeats blocks of 640 steps.
 
-Medians over --repeats updates (after one warm-up update). Random
+Medians over --repeats updates or blocks (after a warm-up one). Random
 observations and rewards of the right shapes: the time of an update does
 not depend on their values.
 
-    .venv/bin/python bench/learner.py                 # both, 3 repeats
+    .venv/bin/python bench/learner.py                 # all three, 3 repeats
     .venv/bin/python bench/learner.py minibatch --profile
+    .venv/bin/python bench/learner.py optimizer --repeats 5
 """
 
 from __future__ import annotations
@@ -51,8 +57,50 @@ def rollout(steps: int, envs: int, obs_dim: int, act_dim: int | None) -> dict[st
             "dones": rng.random((steps, envs)) < 0.01, "last_values": np.zeros(envs, np.float32)}
 
 
+def optimizer_worker(repeats: int) -> None:
+    """In the subprocess: time the two optimizer steps, print one tagged JSON line."""
+    import torch
+
+    from minions.config import WorkloadConfig
+    from minions.workload.envs import describe
+    from minions.workload.flat_adam import FlatAdam
+    from minions.workload.policy import ActorCritic
+    from minions.workload.ppo import make_optimizer
+
+    torch.set_num_threads(1)
+    cfg = WorkloadConfig(env_id="Hopper-v5", hidden_sizes=(64, 64))
+    models = [ActorCritic(describe(cfg.env_id), cfg.hidden_sizes) for _ in range(2)]
+    plain_model, flat_model = models
+    plain = make_optimizer(plain_model, cfg)
+    flat = FlatAdam(flat_model, make_optimizer(flat_model, cfg))
+    for p in plain_model.parameters():
+        p.grad = torch.randn_like(p) * 1e-3
+
+    def plain_step() -> None:
+        torch.nn.utils.clip_grad_norm_(plain_model.parameters(), cfg.max_grad_norm)
+        plain.step()
+
+    def flat_step() -> None:
+        flat.clip_grad_norm_(cfg.max_grad_norm)
+        flat.step()
+
+    flat.grad.normal_(0.0, 1e-3)
+    times: dict[str, list[float]] = {"torch": [], "flat": []}
+    for _ in range(repeats + 1):  # the first block warms up
+        for name, step in (("torch", plain_step), ("flat", flat_step)):
+            started = time.perf_counter()
+            for _ in range(640):
+                step()
+            times[name].append((time.perf_counter() - started) / 640)
+    flat.close()
+    print(TAG + json.dumps({name: median(t[1:]) for name, t in times.items()}), flush=True)
+
+
 def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool) -> None:
     """In the subprocess: time `repeats` updates, print one tagged JSON line."""
+    if task == "optimizer":
+        optimizer_worker(repeats)
+        return
     import torch
 
     from minions.config import load_config
@@ -117,7 +165,8 @@ def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: boo
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("task", nargs="?", choices=("threads", "minibatch", "all"), default="all")
+    parser.add_argument("task", nargs="?", choices=("threads", "minibatch", "optimizer", "all"),
+                        default="all")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -151,6 +200,11 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append([minibatch, threads, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
         print(table("Hopper-sized update (mujoco preset), quiet, median s",
                     ["minibatch", "threads", "s", "load1"], rows))
+    if args.task in ("optimizer", "all"):
+        r = measure("optimizer", 1, args.repeats)
+        rows = [[name, f"{r[name] * 1e6:.1f}"] for name in ("torch", "flat")]
+        print(table(f"one clip + Adam step on Hopper's 2 x 64 policy, us (load1 "
+                    f"{r['load1']:.2f})", ["optimizer", "us"], rows))
     return 0
 
 

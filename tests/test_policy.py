@@ -152,6 +152,30 @@ def test_box_sample_shapes_and_logp_match_evaluate() -> None:
     assert 0.7 < float(z.std()) < 1.3
 
 
+@pytest.mark.parametrize("space", [DISCRETE, BOX], ids=["discrete", "box"])
+@pytest.mark.parametrize("normalize", [False, True], ids=["raw", "normalised"])
+def test_numpy_dist_params_agree_with_torch(space: SpaceInfo, normalize: bool) -> None:
+    """The actor's step loop runs the MLP in numpy; it must be the same function."""
+    torch.manual_seed(3)
+    model = make(space)
+    model.normalize_obs = normalize
+    with torch.no_grad():
+        model.obs_mean.copy_(torch.randn(model.obs_mean.shape))
+        model.obs_var.copy_(torch.rand(model.obs_var.shape) * 4 + 0.01)
+    forward = model.numpy_dist_params()
+    assert forward is not None
+    obs = obs_for(space, n=32) * 6  # some beyond the normalised clip
+    with torch.no_grad():
+        expected = model.dist_params(obs).numpy()
+    got = forward(obs.numpy())
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    # a copy of the weights as they were: a later update does not reach it
+    with torch.no_grad():
+        model.actor[0].bias.add_(1.0)
+    np.testing.assert_array_equal(forward(obs.numpy()), got)
+
+
 def test_mlp_is_tanh_between_orthogonal_layers_with_the_output_gain() -> None:
     torch.manual_seed(0)
     net = mlp(6, (16, 16), 4, out_gain=0.01)

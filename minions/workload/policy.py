@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -188,6 +189,33 @@ class ActorCritic(nn.Module):
     def dist_params(self, obs: torch.Tensor) -> torch.Tensor:
         """Logits (Discrete) or means (Box) of the action distribution."""
         return self.actor(self.features(obs))
+
+    def numpy_dist_params(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """`dist_params` as a numpy function of float32 observations, for the actor's
+        step loop: a copy of the weights as they are now (None for a CNN). A step of a
+        small MLP costs torch's dispatch more than its arithmetic (Hopper's 2 x 64
+        actor: about 75 us in torch, 15 us in numpy); the values agree to float32
+        rounding."""
+        if self.image:
+            return None
+        layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+                  for m in self.actor if isinstance(m, nn.Linear)]
+        mean, inv_std = None, None
+        if self.normalize_obs:
+            mean = self.obs_mean.numpy().copy()
+            inv_std = (1.0 / np.sqrt(self.obs_var.numpy() + np.float32(1e-8))).astype(np.float32)
+
+        def forward(obs: np.ndarray) -> np.ndarray:
+            x = obs
+            if mean is not None:
+                x = np.clip((x - mean) * inv_std, -OBS_CLIP, OBS_CLIP)
+            for i, (weight, bias) in enumerate(layers):
+                x = x @ weight + bias
+                if i < len(layers) - 1:
+                    x = np.tanh(x)
+            return x
+
+        return forward
 
     def evaluate(
         self, obs: torch.Tensor, actions: torch.Tensor

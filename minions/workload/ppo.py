@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from minions.config import WorkloadConfig
+from minions.workload.flat_adam import FlatAdam
 from minions.workload.gae import gae
 from minions.workload.policy import ActorCritic
 
@@ -39,14 +40,14 @@ class UpdateStats:
 
 
 def make_optimizer(model: nn.Module, cfg: WorkloadConfig) -> torch.optim.Adam:
-    # fused: one kernel for the whole Adam step instead of a Python loop over
-    # the parameters (the same update rule; ~2.5x faster on CPU, ~6% of an update)
+    # The state's holder: ppo_update steps it through FlatAdam (one fused kernel over
+    # one buffer); fused here too for any caller that steps it directly
     return torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
 
 
 def ppo_update(
     model: ActorCritic,
-    optimizer: torch.optim.Optimizer,
+    optimizer: torch.optim.Adam,
     rollout: dict[str, np.ndarray],
     cfg: WorkloadConfig,
     kl_coef: float,
@@ -78,39 +79,52 @@ def ppo_update(
 
     generator = torch.Generator().manual_seed(seed)
     minibatch = min(cfg.minibatch_size, batch_size)
-    clip_fracs: list[float] = []
-    for _epoch in range(cfg.epochs):
-        order = torch.randperm(batch_size, generator=generator)
-        for lo in range(0, batch_size - minibatch + 1, minibatch):
-            mb = order[lo : lo + minibatch]
-            new_logp, entropy, new_values, params = model.evaluate(b_obs[mb], b_actions[mb])
-            log_ratio = new_logp - b_logp[mb]
-            ratio = log_ratio.exp()
-            with torch.no_grad():
-                approx_kl = ((ratio - 1) - log_ratio).mean()
-                clip_fracs.append(((ratio - 1.0).abs() > cfg.clip_coef).float().mean().item())
+    minibatches = batch_size // minibatch  # a remainder short of a minibatch is left out
+    used = minibatches * minibatch
+    clipped = torch.zeros((), dtype=torch.int64)
+    with FlatAdam(model, optimizer) as flat:
+        for _epoch in range(cfg.epochs):
+            # one gather per epoch, then each minibatch is a slice: the per-step cost of a
+            # small net is its ops' count, not their size (observations, which can be
+            # most of the batch's memory, are still gathered a minibatch at a time)
+            order = torch.randperm(batch_size, generator=generator)[:used]
+            e_actions, e_logp, e_returns = b_actions[order], b_logp[order], b_returns[order]
+            e_advantages = b_advantages[order].view(minibatches, minibatch)
+            if cfg.normalize_advantages and minibatch > 1:  # per minibatch, as CleanRL
+                e_advantages = ((e_advantages - e_advantages.mean(1, keepdim=True))
+                                / (e_advantages.std(1, keepdim=True) + 1e-8))
+            e_advantages = e_advantages.reshape(-1)
+            e_old_params = b_old_params[order] if kl_coef > 0 else None
+            for lo in range(0, used, minibatch):
+                mb = slice(lo, lo + minibatch)
+                new_logp, entropy, new_values, params = model.evaluate(b_obs[order[mb]],
+                                                                       e_actions[mb])
+                log_ratio = new_logp - e_logp[mb]
+                ratio = log_ratio.exp()
+                mb_advantages = e_advantages[mb]
 
-            mb_advantages = b_advantages[mb]
-            if cfg.normalize_advantages and minibatch > 1:
-                mb_std = mb_advantages.std()
-                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_std + 1e-8)
+                # clipped surrogate objective
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - cfg.clip_coef,
+                                                        1 + cfg.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+                v_loss = 0.5 * (new_values - e_returns[mb]).square().mean()
+                entropy_loss = entropy.mean()
+                loss = pg_loss - cfg.ent_coef * entropy_loss + cfg.vf_coef * v_loss
+                if e_old_params is not None:
+                    # KL(pi_old || pi_new), the penalty RLlib adds
+                    kl_penalty = model.kl(e_old_params[mb], params, p_log_std=old_log_std)
+                    loss = loss + kl_coef * kl_penalty.mean()
 
-            # clipped surrogate objective
-            pg_loss1 = -mb_advantages * ratio
-            pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
-            pg_loss = torch.max(pg_loss1, pg_loss2).mean()
-            v_loss = 0.5 * (new_values - b_returns[mb]).square().mean()
-            entropy_loss = entropy.mean()
-            loss = pg_loss - cfg.ent_coef * entropy_loss + cfg.vf_coef * v_loss
-            if kl_coef > 0:
-                # KL(pi_old || pi_new), the penalty RLlib adds
-                kl_penalty = model.kl(b_old_params[mb], params, p_log_std=old_log_std).mean()
-                loss = loss + kl_coef * kl_penalty
-
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-            optimizer.step()
+                flat.zero_grad()
+                loss.backward()
+                with torch.no_grad():
+                    clipped += ((ratio - 1.0).abs() > cfg.clip_coef).sum()
+                flat.clip_grad_norm_(cfg.max_grad_norm)
+                flat.step()
+    with torch.no_grad():  # of the last minibatch, as CleanRL reports it
+        approx_kl = ((ratio - 1) - log_ratio).mean()
+    clip_fraction = float(clipped) / (cfg.epochs * used)
 
     with torch.no_grad():
         new_params = model.dist_params(b_obs)
@@ -123,7 +137,7 @@ def ppo_update(
     return UpdateStats(
         loss=float(loss.item()), policy_loss=float(pg_loss.item()), value_loss=float(v_loss.item()),
         entropy=float(entropy_loss.item()), approx_kl=float(approx_kl.item()), kl=kl,
-        clip_fraction=float(np.mean(clip_fracs)) if clip_fracs else 0.0,
+        clip_fraction=clip_fraction,
         explained_variance=explained, kl_coef=adapt_kl_coef(kl_coef, kl, cfg.kl_target),
         learn_seconds=time.perf_counter() - start, samples=batch_size,
     )

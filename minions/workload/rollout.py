@@ -58,8 +58,9 @@ def sample(
 ) -> Rollout:
     """Collect `steps` transitions from every env of `envs` (a gymnasium vector env).
 
-    Each step costs one batched forward pass of the policy network and
-    nothing else in torch: the noise is drawn for the whole rollout up front
+    Each step costs one batched forward pass of the policy network (in numpy
+    for an MLP: `ActorCritic.numpy_dist_params`) and nothing else in torch:
+    the noise is drawn for the whole rollout up front
     (Gaussian noise for Box actions, Gumbel noise for Discrete ones:
     argmax(logits + Gumbel) samples the softmax), log-probabilities follow
     from it in one vectorised pass afterwards, and the critic's values come
@@ -98,9 +99,11 @@ def sample(
     returns: list[float] = []
     lengths: list[int] = []
 
+    numpy_params = policy.numpy_dist_params()
     for t in range(steps):
         obs_buf[t] = obs
-        params = policy.dist_params(torch.from_numpy(obs_buf[t])).numpy()
+        params = (numpy_params(obs_buf[t]) if numpy_params is not None
+                  else policy.dist_params(torch.from_numpy(obs_buf[t])).numpy())
         if discrete:
             params_buf[t] = params
             act_buf[t] = np.argmax(params + noise[t], axis=-1)

@@ -1,0 +1,106 @@
+"""Adam and gradient-norm clipping over one flat buffer of a model's parameters.
+
+A PPO update of a small MLP is hundreds of minibatch steps of a few
+thousand values each, where `torch.optim.Adam.step` and
+`torch.nn.utils.clip_grad_norm_` cost more in Python than in arithmetic
+(they loop over and group the parameters at every call):
+`bench/learner.py optimizer` times one clip + step both ways.
+
+`FlatAdam` puts the parameters, their gradients and Adam's moments into
+one buffer each for the length of an update: the parameters and their
+`.grad` become views of it (autograd accumulates into the views), the
+clip is one norm, and a step is one call of the functional
+`torch.optim.adam.adam` (fused). The arithmetic is torch's own, so an
+update is the one `Adam` + `clip_grad_norm_` would make, to float
+rounding. The per-parameter `torch.optim.Adam` stays the state's holder
+(what travels and is checkpointed, minions.workload.state): `FlatAdam`
+reads its moments at the start and writes them back in `close`.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.optim.adam import adam
+
+
+class FlatAdam:
+    """One update's Adam over a flat copy of `model`'s parameters (see the module doc).
+
+    Use as a context manager, or call `close` when the update ends: until then
+    the model's parameters live in the flat buffer.
+    """
+
+    def __init__(self, model: nn.Module, optimizer: torch.optim.Adam) -> None:
+        if len(optimizer.param_groups) != 1:
+            raise ValueError("FlatAdam takes an Adam of one parameter group")
+        group = optimizer.param_groups[0]
+        if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+            raise ValueError("FlatAdam runs plain Adam (no weight decay, amsgrad or maximize)")
+        self._optimizer = optimizer
+        self._beta1, self._beta2 = group["betas"]
+        self._eps = float(group["eps"])
+        self._lr = float(group["lr"])
+        state = optimizer.state
+        params = [p for p in model.parameters() if p.requires_grad]
+        # Adam keeps a step count per parameter; parameters of one count share a slice
+        # (normally all of them: they are stepped together), so each count is one entry
+        params.sort(key=lambda p: float(state[p]["step"]) if state.get(p) else 0.0)
+        total = sum(p.numel() for p in params)
+        self._flat = torch.empty(total)
+        self.grad = torch.zeros(total)
+        self._exp_avg = torch.zeros(total)
+        self._exp_avg_sq = torch.zeros(total)
+        self._slices: list[tuple[nn.Parameter, slice]] = []
+        bounds: dict[float, list[int]] = {}  # step count -> [start, end)
+        start = 0
+        for p in params:
+            span = slice(start, start + p.numel())
+            self._flat[span] = p.detach().reshape(-1)
+            moments = state.get(p)
+            step = float(moments["step"]) if moments else 0.0
+            if moments:
+                self._exp_avg[span] = moments["exp_avg"].reshape(-1)
+                self._exp_avg_sq[span] = moments["exp_avg_sq"].reshape(-1)
+            p.data = self._flat[span].view_as(p)
+            p.grad = self.grad[span].view_as(p)
+            self._slices.append((p, span))
+            bounds.setdefault(step, [start, start])[1] = span.stop
+            start = span.stop
+        self._entries = [(slice(lo, hi), torch.tensor(step)) for step, (lo, hi) in bounds.items()]
+
+    def zero_grad(self) -> None:
+        self.grad.zero_()
+
+    def clip_grad_norm_(self, max_norm: float) -> torch.Tensor:
+        """torch.nn.utils.clip_grad_norm_'s rule (2-norm over all gradients) on the
+        buffer; returns the norm before clipping."""
+        norm = torch.linalg.vector_norm(self.grad)
+        self.grad.mul_((max_norm / (norm + 1e-6)).clamp_(max=1.0))
+        return norm
+
+    def step(self) -> None:
+        spans = [span for span, _ in self._entries]
+        adam([self._flat[s] for s in spans], [self.grad[s] for s in spans],
+             [self._exp_avg[s] for s in spans], [self._exp_avg_sq[s] for s in spans], [],
+             [step for _, step in self._entries], fused=True, amsgrad=False,
+             beta1=self._beta1, beta2=self._beta2, lr=self._lr, weight_decay=0.0,
+             eps=self._eps, maximize=False)
+
+    def close(self) -> None:
+        """Write the moments back to the per-parameter Adam and give every parameter its
+        own storage again (its `.grad` is cleared)."""
+        state = self._optimizer.state
+        for p, span in self._slices:
+            step = next(t for s, t in self._entries if s.start <= span.start < s.stop)
+            state[p] = {"step": step.clone(),
+                        "exp_avg": self._exp_avg[span].view_as(p).clone(),
+                        "exp_avg_sq": self._exp_avg_sq[span].view_as(p).clone()}
+            p.data = p.data.clone()
+            p.grad = None
+
+    def __enter__(self) -> FlatAdam:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
