@@ -196,6 +196,7 @@ def sb3_worker(args: argparse.Namespace) -> None:
             curve.append({"env_steps": int(self.num_timesteps), "train_s": train_s,
                           "eval_mean": mean, "eval_std": _std(returns),
                           **train_window(self.window)})
+            print(json.dumps(curve[-1]), file=sys.stderr, flush=True)  # progress, in the log
             self.window = []
             return not (args.stop_at is not None and mean >= args.stop_at)
 
@@ -227,13 +228,16 @@ def run_sb3(config: str, seed: int, args: argparse.Namespace, logs: Path) -> dic
            "--sb3-threads", str(args.sb3_threads), "--spawned-at", repr(spawned_at)]
     if args.stop_at is not None:
         cmd += ["--stop-at", str(args.stop_at)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    log = logs / f"sb3-{config}-{args.task}-seed{seed}.log"
+    with log.open("w") as stderr:  # the worker's curve points land here as they come
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
     wall = time.time() - spawned_at
-    (logs / f"sb3-{config}-{args.task}-seed{seed}.log").write_text(proc.stdout + proc.stderr)
+    with log.open("a") as out:
+        out.write(proc.stdout)
     lines = [x for x in proc.stdout.splitlines() if x.startswith(RESULT_TAG)]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"SB3 {config} seed {seed} failed (exit {proc.returncode}):\n"
-                           f"{(proc.stdout + proc.stderr)[-3000:]}")
+                           f"{log.read_text()[-3000:]}")
     result = json.loads(lines[-1][len(RESULT_TAG):])
     result["wall_s"] = wall
     result["train_wall_s"] = wall - result["eval_s"]
@@ -528,6 +532,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--table-from", default=None, metavar="JSON",
                         help="run nothing: rebuild the tables, plots and README table from "
                              "a JSON file an earlier --out wrote")
+    parser.add_argument("--merge-into", default=None, metavar="JSON",
+                        help="run only the systems this command names and add their runs to "
+                             "an earlier --out JSON of the same task, steps and evaluations "
+                             "(e.g. SB3 beside a long minions run made before), then write "
+                             "the tables as one run; with --no-preset no minions row is run")
     parser.add_argument("--sb3-worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--sb3-config", default="defaults", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
@@ -559,8 +568,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
             table_name, _, field_name = key.rpartition(".")
             changes["run" if table_name == "run" else "workload"][field_name] = _value(value)
         args.variants[f"minions-{name}"] = changes
-    if not args.variants:
-        parser.error("--no-preset needs at least one --variant")
+    if not args.variants and not args.merge_into:
+        parser.error("--no-preset needs at least one --variant (or --merge-into)")
     return args
 
 
@@ -617,6 +626,10 @@ def main(argv: list[str] | None = None) -> int:
               f"final eval {fmt(r['final_eval'], 1)}, load {r['load_1min_start_end'][0]:.2f}",
               flush=True)
 
+    saved = json.loads(Path(args.merge_into).read_text()) if args.merge_into else None
+    if saved:
+        check_mergeable(saved, args)
+        args.variants = {**saved["settings"]["variants"], **args.variants}
     with tempfile.TemporaryDirectory(prefix="minions-speed-") as tmp:
         root = Path(args.runs_root) if args.runs_root else Path(tmp)
         logs = root / "bench-logs"
@@ -626,8 +639,22 @@ def main(argv: list[str] | None = None) -> int:
                 result = run_one(system, seed, args, root, logs)
                 results[system].append(result)
                 report(system, seed, result)
+    if saved:
+        results = {**saved["results"], **results}
     finish(results, args)
     return 0
+
+
+def check_mergeable(saved: dict[str, Any], args: argparse.Namespace) -> None:
+    """Refuse to merge runs whose task, length or evaluations differ: one table would
+    then compare unlike things."""
+    keys = ("task", "seeds", "steps", "stop_at", "eval_every", "eval_episodes")
+    differ = [f"{k}: {saved['settings'][k]!r} there, {getattr(args, k)!r} here"
+              for k in keys if saved["settings"][k] != getattr(args, k)]
+    if differ:
+        raise SystemExit(f"--merge-into {args.merge_into}: the runs differ ({'; '.join(differ)}); "
+                         "give this command the same --task, --seeds, --steps, --stop-at, "
+                         "--eval-every and --eval-episodes")
 
 
 def finish(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace) -> None:
