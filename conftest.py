@@ -1,4 +1,5 @@
-"""Tests that measure the machine run alone, also when the suite runs in parallel.
+"""Tests that measure the machine run alone, also when the suite runs in parallel;
+and no test leaves its worker with Ctrl-C ignored or blocked.
 
 `make test` runs the suite on pytest-xdist workers. A test marked `alone`
 measures something of the whole machine (which CPUs other processes keep busy,
@@ -11,6 +12,8 @@ while no other test does; the others take it shared and run side by side.
 from __future__ import annotations
 
 import fcntl
+import signal
+import warnings
 from collections.abc import Iterator
 
 import pytest
@@ -25,3 +28,32 @@ def machine_lock(request: pytest.FixtureRequest,
     with open(shared / "machine.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
         yield
+
+
+SIGINT_AT_START = signal.getsignal(signal.SIGINT)
+MASK_AT_START = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
+@pytest.fixture(autouse=True)
+def sigint_as_at_start(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Put SIGINT's handler and the signal mask back as the worker started, after
+    each test (before it too, against a wider fixture that changed them).
+
+    A child inherits an ignored or blocked SIGINT through fork and exec, and
+    a deploy started with one never sees a Ctrl-C: on one xdist worker all
+    four Ctrl-C tests of a suite run failed that way (the deploy trained on),
+    and they pass alone. What changed it is named in a warning.
+    """
+    for when in ("before", "after"):
+        changed = []
+        if signal.getsignal(signal.SIGINT) is not SIGINT_AT_START:
+            changed.append(f"SIGINT's handler ({signal.getsignal(signal.SIGINT)!r})")
+            signal.signal(signal.SIGINT, SIGINT_AT_START)
+        if signal.pthread_sigmask(signal.SIG_BLOCK, []) != MASK_AT_START:
+            changed.append("the signal mask")
+            signal.pthread_sigmask(signal.SIG_SETMASK, MASK_AT_START)
+        if changed:
+            warnings.warn(f"{when} {request.node.nodeid}: {' and '.join(changed)} had "
+                          "changed; put back as the worker started", stacklevel=1)
+        if when == "before":
+            yield

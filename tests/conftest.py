@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import signal
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -28,6 +30,24 @@ def runtime_pids(instance_ids: set[str]) -> list[int]:
         if any(i.encode() in cmdline for i in instance_ids):
             pids.append(int(proc.name))
     return pids
+
+
+def interrupt_with_ctrl_c(proc: subprocess.Popen[str], timeout: float = 60) -> str:
+    """Send a deploy SIGINT and return its stderr once it exits; a deploy that does not
+    exit in `timeout` is killed (not left training beside the rest of the suite)."""
+    status = Path(f"/proc/{proc.pid}/status").read_text()
+    masks = dict(line.split(":\t") for line in status.splitlines() if line.startswith("Sig"))
+    sigint = 1 << (signal.SIGINT - 1)
+    assert not int(masks["SigIgn"], 16) & sigint and not int(masks["SigBlk"], 16) & sigint, \
+        "the deploy started with SIGINT ignored or blocked (inherited from the test process)"
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+    return err
 
 
 def run_instance_ids(run_dir: Path) -> set[str]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -14,7 +13,7 @@ import pytest
 from minions import jsonl
 from minions.billing import read_ledger
 from minions.testing import kill_resume
-from tests.conftest import run_instance_ids, runtime_pids
+from tests.conftest import interrupt_with_ctrl_c, run_instance_ids, runtime_pids
 
 DEPLOY = [*kill_resume.DEPLOY, "--backend", "local"]
 METRIC_KEYS = {"round", "actors", "reward_mean", "learner_loss", "kl", "learner_time",
@@ -76,8 +75,7 @@ def test_ctrl_c_leaves_no_runtime_process(tmp_path: Path) -> None:
         time.sleep(0.2)
     ids = run_instance_ids(run_dir)
     assert ids and runtime_pids(ids), "the run should have live functions mid-round"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    err = interrupt_with_ctrl_c(proc)
     assert proc.returncode == 130, err[-2000:]
     assert runtime_pids(run_instance_ids(run_dir)) == []
     assert json.loads((run_dir / "summary.json").read_text())["stop_reason"] == "interrupted"

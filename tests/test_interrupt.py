@@ -18,7 +18,7 @@ from minions.config import load_config
 from minions.testing import kill_resume
 from minions.trainer import Trainer
 from minions_local import LocalBackend
-from tests.conftest import run_instance_ids, runtime_pids
+from tests.conftest import interrupt_with_ctrl_c, run_instance_ids, runtime_pids
 
 DEPLOY = [*kill_resume.DEPLOY, "--backend", "local", "--target", "1e9", "--max-rounds", "50",
           "--actors", "2", "--num-envs", "2", "--steps-per-env", "32", "--epochs", "1"]
@@ -122,8 +122,7 @@ def test_ctrl_c_early_in_a_deploy_exits_130_and_leaves_nothing(tmp_path: Path,
     while not ready() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
     assert proc.poll() is None, "the run ended before the interrupt"
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    err = interrupt_with_ctrl_c(proc)
     assert proc.returncode == 130, err[-3000:]
     assert "interrupted" in err
     assert "Traceback" not in err and "AttributeError" not in err, err[-3000:]
