@@ -1,6 +1,6 @@
 """Where a learner's update time goes: torch threads on a shared machine, and minibatch size.
 
-Three measurements, each in its own subprocess (torch's thread pool is set
+Four measurements, each in its own subprocess (torch's thread pool is set
 once per process), one after the other, with the 1-minute load average
 printed before each:
 
@@ -10,8 +10,10 @@ printed before each:
             2 threads with OMP_WAIT_POLICY=PASSIVE. This is why the runtime
             fits its threads to the free CPUs (minions/runtime/cpus.py).
   minibatch a Hopper-sized update (--preset mujoco: 4 x 1024 steps, 10
-            epochs) at minibatch 64 and 256, each on 1 and 2 threads.
+            epochs) at minibatch 64, 128 and 256, each on 1 and 2 threads.
             `--profile` adds torch's profiler table for minibatch 64.
+  small     bench/speed.py's minions-fast update (2 x 64 nets, 2 x 1024 steps,
+            10 epochs of minibatch 64) on 1 and 2 threads.
   optimizer one optimizer step (clip the gradients' norm, then Adam) on the
             2 x 64 Hopper policy (bench/speed.py's minions-fast), 1 thread:
             torch.optim.Adam(fused=True) + clip_grad_norm_ over the parameters,
@@ -22,7 +24,7 @@ Medians over --repeats updates or blocks (after a warm-up one). Random
 observations and rewards of the right shapes: the time of an update does
 not depend on their values.
 
-    .venv/bin/python bench/learner.py                 # all three, 3 repeats
+    .venv/bin/python bench/learner.py                 # all four, 3 repeats
     .venv/bin/python bench/learner.py minibatch --profile
     .venv/bin/python bench/learner.py optimizer --repeats 5
 """
@@ -112,6 +114,11 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool)
     if task == "threads":
         cfg = load_config(None, {}, {"env_id": "CartPole-v1"}).workload
         batch = rollout(cfg.steps_per_env, 4 * cfg.num_envs, 4, None)
+    elif task == "small":
+        cfg = load_config(None, {"preset": "mujoco"}, {
+            "env_id": "Hopper-v5", "hidden_sizes": [64, 64], "normalize_obs": False,
+            "scale_rewards": False}).workload
+        batch = rollout(cfg.steps_per_env, 2, 11, 3)
     else:
         cfg = load_config(None, {"preset": "mujoco"},
                           {"env_id": "Hopper-v5", "minibatch_size": minibatch}).workload
@@ -165,8 +172,8 @@ def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: boo
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("task", nargs="?", choices=("threads", "minibatch", "optimizer", "all"),
-                        default="all")
+    parser.add_argument("task", nargs="?", default="all",
+                        choices=("threads", "minibatch", "small", "optimizer", "all"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -193,13 +200,20 @@ def main(argv: list[str] | None = None) -> int:
                     rows))
     if args.task in ("minibatch", "all"):
         rows = []
-        for minibatch in (64, 256):
+        for minibatch in (64, 128, 256):
             for threads in (1, 2):
                 r = measure("minibatch", threads, args.repeats, minibatch=minibatch,
                             profile=args.profile and minibatch == 64 and threads == 1)
                 rows.append([minibatch, threads, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
         print(table("Hopper-sized update (mujoco preset), quiet, median s",
                     ["minibatch", "threads", "s", "load1"], rows))
+    if args.task in ("small", "all"):
+        rows = []
+        for threads in (1, 2):
+            r = measure("small", threads, args.repeats)
+            rows.append([threads, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
+        print(table("Hopper 2 x 64 update (minions-fast), quiet, median s",
+                    ["threads", "s", "load1"], rows))
     if args.task in ("optimizer", "all"):
         r = measure("optimizer", 1, args.repeats)
         rows = [[name, f"{r[name] * 1e6:.1f}"] for name in ("torch", "flat")]
