@@ -47,10 +47,11 @@ class FlatAdam:
         # (normally all of them: they are stepped together), so each count is one entry
         params.sort(key=lambda p: float(state[p]["step"]) if state.get(p) else 0.0)
         total = sum(p.numel() for p in params)
-        self._flat = torch.empty(total)
-        self.grad = torch.zeros(total)
-        self._exp_avg = torch.zeros(total)
-        self._exp_avg_sq = torch.zeros(total)
+        first = params[0] if params else torch.empty(0)  # the buffers take its dtype, device
+        self._flat = first.new_empty(total)
+        self.grad = first.new_zeros(total)
+        self._exp_avg = first.new_zeros(total)
+        self._exp_avg_sq = first.new_zeros(total)
         self._slices: list[tuple[nn.Parameter, slice]] = []
         bounds: dict[float, list[int]] = {}  # step count -> [start, end)
         start = 0

@@ -194,8 +194,8 @@ class ActorCritic(nn.Module):
         """`dist_params` as a numpy function of float32 observations, for the actor's
         step loop: a copy of the weights as they are now (None for a CNN). A step of a
         small MLP costs torch's dispatch more than its arithmetic (Hopper's 2 x 64
-        actor: about 75 us in torch, 15 us in numpy); the values agree to float32
-        rounding."""
+        actor: 1,024 sampled steps took 0.29 s this way, 0.41 s through torch); the
+        values agree to float32 rounding."""
         if self.image:
             return None
         layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
