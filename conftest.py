@@ -30,6 +30,14 @@ def machine_lock(request: pytest.FixtureRequest,
         yield
 
 
+# A suite started in the background by a non-interactive shell (`make test &` in a
+# script) inherits SIGINT ignored: POSIX shells ignore SIGINT and SIGQUIT in
+# asynchronous commands when job control is off. Every deploy a test starts would
+# inherit that too and never see the Ctrl-C the test sends (all four Ctrl-C tests
+# failed so). The suite puts the default back for itself and its children.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 SIGINT_AT_START = signal.getsignal(signal.SIGINT)
 MASK_AT_START = signal.pthread_sigmask(signal.SIG_BLOCK, [])
 
@@ -37,12 +45,9 @@ MASK_AT_START = signal.pthread_sigmask(signal.SIG_BLOCK, [])
 @pytest.fixture(autouse=True)
 def sigint_as_at_start(request: pytest.FixtureRequest) -> Iterator[None]:
     """Put SIGINT's handler and the signal mask back as the worker started, after
-    each test (before it too, against a wider fixture that changed them).
-
-    A child inherits an ignored or blocked SIGINT through fork and exec, and
-    a deploy started with one never sees a Ctrl-C: on one xdist worker all
-    four Ctrl-C tests of a suite run failed that way (the deploy trained on),
-    and they pass alone. What changed it is named in a warning.
+    each test (before it too, against a wider fixture that changed them), so that
+    no test leaves a later one's children with Ctrl-C ignored or blocked; a
+    warning names the test that changed them.
     """
     for when in ("before", "after"):
         changed = []
