@@ -52,8 +52,9 @@ class FlatAdam:
         self.grad = first.new_zeros(total)
         self._exp_avg = first.new_zeros(total)
         self._exp_avg_sq = first.new_zeros(total)
-        self._slices: list[tuple[nn.Parameter, slice]] = []
+        self._slices: list[tuple[nn.Parameter, slice, torch.Tensor]] = []
         bounds: dict[float, list[int]] = {}  # step count -> [start, end)
+        steps: dict[float, torch.Tensor] = {}  # step count -> its tensor, shared by its slice
         start = 0
         for p in params:
             span = slice(start, start + p.numel())
@@ -65,10 +66,10 @@ class FlatAdam:
                 self._exp_avg_sq[span] = moments["exp_avg_sq"].reshape(-1)
             p.data = self._flat[span].view_as(p)
             p.grad = self.grad[span].view_as(p)
-            self._slices.append((p, span))
+            self._slices.append((p, span, steps.setdefault(step, torch.tensor(step))))
             bounds.setdefault(step, [start, start])[1] = span.stop
             start = span.stop
-        self._entries = [(slice(lo, hi), torch.tensor(step)) for step, (lo, hi) in bounds.items()]
+        self._entries = [(slice(lo, hi), steps[step]) for step, (lo, hi) in bounds.items()]
 
     def zero_grad(self) -> None:
         self.grad.zero_()
@@ -92,8 +93,7 @@ class FlatAdam:
         """Write the moments back to the per-parameter Adam and give every parameter its
         own storage again (its `.grad` is cleared)."""
         state = self._optimizer.state
-        for p, span in self._slices:
-            step = next(t for s, t in self._entries if s.start <= span.start < s.stop)
+        for p, span, step in self._slices:
             state[p] = {"step": step.clone(),
                         "exp_avg": self._exp_avg[span].view_as(p).clone(),
                         "exp_avg_sq": self._exp_avg_sq[span].view_as(p).clone()}
