@@ -13,7 +13,10 @@ printed before each:
             epochs) at minibatch 64, 128 and 256, each on 1 and 2 threads.
             `--profile` adds torch's profiler table for minibatch 64.
   small     bench/speed.py's minions-fast update (2 x 64 nets, 2 x 1024 steps,
-            10 epochs of minibatch 64) on 1 and 2 threads.
+            10 epochs of minibatch 64) on 1 and 2 threads, quiet and beside a
+            process spinning on one core; then on 2 threads with the spinner
+            starting after the first epoch, the threads kept for the call or
+            re-fitted between epochs (minions.runtime.cpus.FittedThreads).
   optimizer one optimizer step (clip the gradients' norm, then Adam) on the
             2 x 64 Hopper policy (bench/speed.py's minions-fast), 1 thread:
             torch.optim.Adam(fused=True) + clip_grad_norm_ over the parameters,
@@ -98,7 +101,38 @@ def optimizer_worker(repeats: int) -> None:
     print(TAG + json.dumps({name: median(t[1:]) for name, t in times.items()}), flush=True)
 
 
-def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool) -> None:
+def update_with_a_spinner_from_epoch_2(update: Any, threads: int, fitted: bool) -> float:
+    """Time one update (`update(between_epochs)`) where another process starts spinning
+    on a core after the first epoch, as a process that starts mid-update does; `fitted`:
+    the runtime's FittedThreads re-fits the threads between epochs, else they stay."""
+    import torch
+
+    from minions.runtime.cpus import CpuShare, FittedThreads
+
+    torch.set_num_threads(threads)
+    time.sleep(0.3)  # the last update's spinner is gone: the probe sees a quiet machine
+    fit = FittedThreads(CpuShare(), threads, torch.set_num_threads, torch.get_num_threads)
+    spinner: list[subprocess.Popen[bytes]] = []
+
+    def between_epochs() -> None:
+        if not spinner:
+            spinner.append(subprocess.Popen(SPIN))
+        if fitted:
+            fit.refit()
+
+    try:
+        with fit:
+            started = time.perf_counter()
+            update(between_epochs)
+            return time.perf_counter() - started
+    finally:
+        for proc in spinner:
+            proc.kill()
+            proc.wait()
+
+
+def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
+           mid: str = "") -> None:
     """In the subprocess: time `repeats` updates, print one tagged JSON line."""
     if task == "optimizer":
         optimizer_worker(repeats)
@@ -128,6 +162,11 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool)
     ppo_update(model, optimizer, batch, cfg, 0.0, 0)  # warm-up
     times = []
     for seed in range(1, repeats + 1):
+        if mid:
+            times.append(update_with_a_spinner_from_epoch_2(
+                lambda hook, seed=seed: ppo_update(model, optimizer, batch, cfg, 0.0, seed,
+                                                   hook), threads, fitted=mid == "fitted"))
+            continue
         started = time.perf_counter()
         ppo_update(model, optimizer, batch, cfg, 0.0, seed)
         times.append(time.perf_counter() - started)
@@ -143,7 +182,7 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool)
 
 
 def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: bool = False,
-            passive: bool = False, profile: bool = False) -> dict[str, Any]:
+            passive: bool = False, profile: bool = False, mid: str = "") -> dict[str, Any]:
     env = dict(os.environ)
     if passive:
         env["OMP_WAIT_POLICY"] = "PASSIVE"
@@ -155,7 +194,7 @@ def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: boo
         proc = subprocess.run(
             [sys.executable, __file__, "--worker", task, "--threads", str(threads),
              "--minibatch", str(minibatch), "--repeats", str(repeats),
-             *(["--profile"] if profile else [])],
+             *(["--profile"] if profile else []), *(["--mid", mid] if mid else [])],
             capture_output=True, text=True, env=env)
     finally:
         if spinner is not None:
@@ -179,9 +218,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--minibatch", type=int, default=64, help=argparse.SUPPRESS)
+    parser.add_argument("--mid", default="", choices=("", "fixed", "fitted"),
+                        help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        worker(args.worker, args.threads, args.minibatch, args.repeats, args.profile)
+        worker(args.worker, args.threads, args.minibatch, args.repeats, args.profile, args.mid)
         return 0
     note = busy_note()
     if note:
@@ -209,11 +250,18 @@ def main(argv: list[str] | None = None) -> int:
                     ["minibatch", "threads", "s", "load1"], rows))
     if args.task in ("small", "all"):
         rows = []
-        for threads in (1, 2):
-            r = measure("small", threads, args.repeats)
-            rows.append([threads, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
-        print(table("Hopper 2 x 64 update (minions-fast), quiet, median s",
-                    ["threads", "s", "load1"], rows))
+        for spin in (False, True):
+            for threads in (1, 2):
+                r = measure("small", threads, args.repeats, spin=spin)
+                rows.append([threads, "a core spinning" if spin else "quiet",
+                             f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
+        for mid in ("fixed", "fitted"):  # the spinner starts after epoch 1
+            r = measure("small", 2, args.repeats, mid=mid)
+            rows.append([f"2, {'re-fitted' if mid == 'fitted' else 'kept'} between epochs",
+                         "a core spinning from epoch 2", f"{r['median_s']:.3f}",
+                         f"{r['load1']:.2f}"])
+        print(table("Hopper 2 x 64 update (minions-fast), median s",
+                    ["threads", "machine", "s", "load1"], rows))
     if args.task in ("optimizer", "all"):
         r = measure("optimizer", 1, args.repeats)
         rows = [[name, f"{r[name] * 1e6:.1f}"] for name in ("torch", "flat")]

@@ -11,7 +11,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from minions.runtime.cpus import CpuShare
+from minions.runtime.cpus import CpuShare, FittedThreads
 
 SPIN = [sys.executable, "-c", "while True: pass"]
 
@@ -74,3 +74,30 @@ def test_the_first_call_probes_before_it_has_a_window() -> None:
     threads = share.threads(4)
     assert share.others is not None and 1 <= threads <= min(4, len(share.cpus))
     assert time.monotonic() - started < 0.5
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to share one")
+def test_contention_that_starts_inside_a_call_is_met_at_the_next_epoch() -> None:
+    """A window per epoch: a process that starts mid-update costs the update a thread
+    from the next epoch on, not only from the next call."""
+    threads = [0]
+    share = CpuShare()
+    limit = len(share.cpus)
+    fitted = FittedThreads(share, limit, lambda n: threads.__setitem__(0, n),
+                           lambda: threads[0])
+    with fitted:
+        assert threads[0] == limit  # the probe saw the machine quiet
+        time.sleep(0.3)             # epoch 1, quiet
+        fitted.refit()
+        assert threads[0] == limit
+        spinner = subprocess.Popen(SPIN)
+        try:
+            time.sleep(0.6)         # epoch 2: another process took a core
+            fitted.refit()
+            assert threads[0] == limit - 1, share.others
+        finally:
+            spinner.kill()
+            spinner.wait()
+        time.sleep(0.6)             # epoch 3: the core is free again
+        fitted.refit()
+        assert threads[0] == limit, share.others

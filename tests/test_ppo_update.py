@@ -119,6 +119,21 @@ def test_update_is_deterministic_given_its_seed(cartpole) -> None:  # type: igno
     assert not all(torch.equal(a, b) for a, b in zip(results[0][1], results[2][1], strict=True))
 
 
+def test_the_between_epochs_hook_runs_between_epochs_and_changes_nothing(cartpole) -> None:  # type: ignore[no-untyped-def]
+    """The runtime re-fits its threads there: the update must be the same with it."""
+    base, arrays = cartpole
+    cfg = config(epochs=3)
+    calls: list[int] = []
+    hooked, plain = copy.deepcopy(base), copy.deepcopy(base)
+    with_hook = ppo_update(hooked, make_optimizer(hooked, cfg), arrays, cfg, 0.0, seed=5,
+                           between_epochs=lambda: calls.append(len(calls)))
+    without = ppo_update(plain, make_optimizer(plain, cfg), arrays, cfg, 0.0, seed=5)
+    assert calls == [0, 1]  # after epochs 1 and 2, not after the last
+    assert with_hook.loss == without.loss
+    assert all(torch.equal(a, b) for a, b in zip(hooked.parameters(), plain.parameters(),
+                                                 strict=True))
+
+
 def test_clip_fraction_is_a_fraction(cartpole) -> None:  # type: ignore[no-untyped-def]
     base, arrays = cartpole
     fractions = {}

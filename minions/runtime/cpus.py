@@ -9,15 +9,18 @@ OMP_WAIT_POLICY=PASSIVE cuts that loss (0.59 s) but makes the quiet update
 0.66 s, so the fix is the thread count, not the waiting (`bench/learner.py
 threads`, medians of 3).
 
-`CpuShare` measures, over each learn call, how much CPU time other
-processes took on this process's allowed CPUs (/proc/stat's busy ticks
-less this process's own), and the next call runs on the CPUs that were
-free, at least one and at most the function's vCPUs. The window is the
-call itself, not the time before it: just before a learn call the run's
-own actors were sampling on every core, and that is not contention the
-update meets. The first call has no window yet, so it probes for
-PROBE_S first. A busy core beside a run then costs a learner one thread,
-in proportion, rather than a stall at every barrier.
+`CpuShare` measures, over a window of a learn call, how much CPU time
+other processes took on this process's allowed CPUs (/proc/stat's busy
+ticks less this process's own), and `FittedThreads` runs the next stretch
+on the CPUs that were free, at least one and at most the function's vCPUs.
+The windows are the call's own epochs, not the time before it: just before
+a learn call the run's own actors were sampling on every core, and that is
+not contention the update meets. A window per epoch, not per call, matters
+when the contention starts inside a call: a Hopper update of 2 x 64 nets
+took 17.2 s instead of 1.0 s when another process started in the middle
+of it on 2 threads (bench/README.md). The first call has no window yet,
+so it probes for PROBE_S first. A busy core beside a run then costs a
+learner one thread, in proportion, rather than a stall at every barrier.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
+from types import TracebackType
 
 log = logging.getLogger("minions.runtime.cpus")
 
@@ -91,3 +96,42 @@ class CpuShare:
             self.end()
         free = len(self.cpus) - (self.others or 0.0)
         return max(1, min(limit, math.floor(free + 0.5)))
+
+
+class FittedThreads:
+    """A learn call's torch threads, fitted to the free CPUs at its start and again at
+    every `refit` (between epochs), each time from the window since the last fit.
+
+        with fitted:                       # fit, then measure
+            update(between_epochs=fitted.refit)
+    """
+
+    def __init__(self, share: CpuShare, limit: int, set_threads: Callable[[int], None],
+                 get_threads: Callable[[], int]) -> None:
+        self.share = share
+        self.limit = limit
+        self._set = set_threads
+        self._get = get_threads
+
+    def fit(self) -> int:
+        threads = self.share.threads(self.limit)
+        if threads != self._get():
+            log.info("learning on %d thread(s): %.1f of %d CPUs were busy with other "
+                     "processes", threads, self.share.others or 0.0, len(self.share.cpus))
+            self._set(threads)
+        return threads
+
+    def refit(self) -> None:
+        """Close the window, fit the threads to what it saw, open the next one."""
+        self.share.end()
+        self.fit()
+        self.share.begin()
+
+    def __enter__(self) -> FittedThreads:
+        self.fit()
+        self.share.begin()
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.share.end()

@@ -253,7 +253,10 @@ class LearnerFunction:
         self._policies = _Policies()
         self._faults = faults if faults is not None else FaultPlan()
 
-    def learn(self, task: LearnTask, receive_seconds: float = 0.0) -> LearnResult:
+    def learn(self, task: LearnTask, receive_seconds: float = 0.0,
+              between_epochs: Callable[[], None] | None = None) -> LearnResult:
+        """One PPO update; `between_epochs` is called after each epoch but the last (the
+        runtime re-fits its torch threads there)."""
         if not (math.isfinite(task.kl_coef) and task.kl_coef >= 0):
             raise WireError("kl_coef must be a finite number >= 0")
         check_batch(task.batch)
@@ -275,7 +278,8 @@ class LearnerFunction:
         load_weights(model, weights)  # checks names, shapes, dtypes, finite values first
         optimizer = make_optimizer(model, cfg)
         load_optimizer(model, optimizer, opt_state)  # likewise
-        update = ppo_update(model, optimizer, task.batch, cfg, task.kl_coef, task.seed)
+        update = ppo_update(model, optimizer, task.batch, cfg, task.kl_coef, task.seed,
+                            between_epochs)
         new_weights = weights_to_arrays(model)
         new_opt = optimizer_to_arrays(model, optimizer)
         if first_non_finite(new_weights) or first_non_finite(new_opt):

@@ -22,7 +22,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from minions import serde, wire
 from minions.errors import ConfigError, WireError, WorkloadError
 from minions.protocol import LearnResult, LearnTask
-from minions.runtime.cpus import CpuShare
+from minions.runtime.cpus import CpuShare, FittedThreads
 from minions.runtime.faults import FaultPlan
 from minions.runtime.functions import (
     ActorFunction,
@@ -139,17 +139,10 @@ class FunctionServicer(pb_grpc.FunctionServicer):
 
     def _learn_on_free_cpus(self, task: LearnTask, received: float) -> LearnResult:
         """The update on as many torch threads as the function's vCPUs, cut to the CPUs
-        other processes left free during the last update (minions.runtime.cpus)."""
-        threads = self._cpus.threads(self.settings.threads)
-        if threads != torch.get_num_threads():
-            log.info("learning on %d thread(s): %.1f of %d CPUs were busy with other "
-                     "processes", threads, self._cpus.others or 0.0, len(self._cpus.cpus))
-            set_threads(threads)
-        self._cpus.begin()
-        try:
-            return self._learner.learn(task, received)
-        finally:
-            self._cpus.end()
+        other processes left free during the last epoch (minions.runtime.cpus)."""
+        with FittedThreads(self._cpus, self.settings.threads, set_threads,
+                           torch.get_num_threads) as fitted:
+            return self._learner.learn(task, received, between_epochs=fitted.refit)
 
     def Shutdown(self, request: pb.ShutdownRequest, context: grpc.ServicerContext
                  ) -> pb.ShutdownReply:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,8 +53,14 @@ def ppo_update(
     cfg: WorkloadConfig,
     kl_coef: float,
     seed: int,
+    between_epochs: Callable[[], None] | None = None,
 ) -> UpdateStats:
-    """One PPO update (epochs x minibatches) on a round's rollout, in place."""
+    """One PPO update (epochs x minibatches) on a round's rollout, in place.
+
+    `between_epochs`, if given, is called after every epoch but the last: a place to
+    adapt to the machine (the local runtime re-fits its torch threads there) that
+    leaves the update's arithmetic alone.
+    """
     start = time.perf_counter()
     scale = model.reward_scale() if cfg.scale_rewards else 1.0
     raw = np.sign(rollout["rewards"]) if cfg.clip_rewards else rollout["rewards"]
@@ -83,7 +90,9 @@ def ppo_update(
     used = minibatches * minibatch
     clipped = torch.zeros((), dtype=torch.int64)
     with FlatAdam(model, optimizer) as flat:
-        for _epoch in range(cfg.epochs):
+        for epoch in range(cfg.epochs):
+            if epoch and between_epochs is not None:
+                between_epochs()
             # one gather per epoch, then each minibatch is a slice: the per-step cost of a
             # small net is its ops' count, not their size (observations, which can be
             # most of the batch's memory, are still gathered a minibatch at a time)
