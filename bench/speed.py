@@ -354,16 +354,29 @@ def bound(run: dict[str, Any]) -> tuple[float, bool]:
     return (t, False) if t is not None else (run["train_wall_s"], True)
 
 
-def censored_median(values: list[tuple[float, str]]) -> str:
+def censored_median_value(values: list[tuple[float, str]]) -> tuple[float, str]:
     """The median of values some of which are bounds ("<" or ">" beside them, sorted as
-    their value), marked with the bound's sign when a bound is in the middle."""
-    if not values:
-        return "-"
+    their value), and the bound's sign when a bound is in the middle ("" if none)."""
     ordered = sorted(values, key=lambda v: v[0])
     middle = ordered[(len(ordered) - 1) // 2: len(ordered) // 2 + 1]
     value = sum(v for v, _ in middle) / len(middle)
-    kind = next((k for _, k in middle if k), "")
+    return value, next((k for _, k in middle if k), "")
+
+
+def censored_median(values: list[tuple[float, str]]) -> str:
+    if not values:
+        return "-"
+    value, kind = censored_median_value(values)
     return f"{kind}{value:.2f}"
+
+
+def ratio_of_medians(mine: list[dict[str, Any]], theirs: list[dict[str, Any]]) -> str:
+    """minions' median time over SB3's: unlike the per-seed ratios it does not pair
+    seed i of one library with seed i of the other, whose random streams differ."""
+    (a, a_cut), (b, b_cut) = (censored_median_value(
+        [(t, ">" if cut else "") for t, cut in map(bound, runs)]) for runs in (mine, theirs))
+    kind = "?" if a_cut and b_cut else (">" if a_cut else ("<" if b_cut else ""))
+    return f"{kind}{a / b:.2f}"
 
 
 def seed_ratio(mine: dict[str, Any], theirs: dict[str, Any]) -> tuple[float, str]:
@@ -402,8 +415,8 @@ def train_change(run: dict[str, Any]) -> str:
 
 def ratio_rows(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace
                ) -> list[list[str]]:
-    """Per minions variant and SB3 configuration: the per-seed time ratios and their
-    median (below 1: minions is faster)."""
+    """Per minions variant and SB3 configuration: the per-seed time ratios, their
+    median, and the ratio of the median times (below 1: minions is faster)."""
     rows = []
     for mine in args.variants:
         for theirs in (s for s in results if s not in args.variants):
@@ -411,14 +424,15 @@ def ratio_rows(results: dict[str, list[dict[str, Any]]], args: argparse.Namespac
                       zip(results[mine], results[theirs], strict=False)]
             rows.append([f"{mine} / {theirs}",
                          " / ".join(f"{k}{v:.2f}" for v, k in ratios),
-                         censored_median(ratios)])
+                         censored_median(ratios),
+                         ratio_of_medians(results[mine], results[theirs])])
     return rows
 
 
 HEADER = ["system", "reached", "time to eval >= T (s), per seed", "median (s)",
           "env steps to T", "final eval", "median final",
           "training return, first -> last point", "load 1-min (start-end)"]
-RATIO_HEADER = ["time ratio", "per seed", "median"]
+RATIO_HEADER = ["time ratio", "per seed", "median", "of the median times"]
 
 
 def markdown(title: str, rows: list[list[str]], ratios: list[list[str]]) -> str:

@@ -176,6 +176,20 @@ PRESETS: dict[str, dict[str, Any]] = {
         "epochs": 10, "minibatch_size": 64, "ent_coef": 0.0, "vf_coef": 0.5,
         "max_grad_norm": 0.5,
     },
+    # MuJoCo to a first good policy fast: SB3's PPO defaults for continuous control (2 x 64
+    # tanh networks, raw observations and rewards, the value loss weighted 1.0 * 0.5 * MSE
+    # as SB3 weighs it: with CleanRL's 0.5 * 0.5 * MSE Hopper took 131k / 131k / 188k env
+    # steps to 1,000, with this 74k / 123k / 131k). With 2 actors (one per core here) a
+    # round is SB3's 2,048 steps: Hopper-v5 reached a deterministic 1,000 in a median
+    # 86.7 s against SB3's 130.3 s (bench/README.md). Its quality at 1M steps is not
+    # measured; `mujoco` (2 x 256, normalised) is the preset measured there.
+    "mujoco-fast": {
+        "num_envs": 1, "steps_per_env": 1024, "hidden_sizes": [64, 64],
+        "normalize_obs": False, "scale_rewards": False, "log_std_init": 0.0,
+        "learning_rate": 3e-4, "gamma": 0.99, "gae_lambda": 0.95, "clip_coef": 0.2,
+        "epochs": 10, "minibatch_size": 64, "ent_coef": 0.0, "vf_coef": 1.0,
+        "max_grad_norm": 0.5,
+    },
     # Atari (ALE/...-v5 or ...NoFrameskip-v4): the CNN, CleanRL's Atari PPO settings
     # (8 envs x 128 steps, clipped rewards, 4 epochs of minibatch 256: 4 per 1,024
     # samples, the learning rate annealed to 0, a lost life terminal for the learner
@@ -201,7 +215,8 @@ class RunConfig:
 
     backend: str = opt("local", "backend plugin that runs the functions (see `minions backends`)")
     preset: str = opt("default", "workload preset: default (fast CartPole), paper (Table 1), "
-                                 "mujoco (Hopper, HalfCheetah, Humanoid) or atari",
+                                 "mujoco (Hopper, HalfCheetah, Humanoid), mujoco-fast "
+                                 "(the same tasks to a first good policy sooner) or atari",
                       one_of(*PRESETS))
     actors: int = opt(4, "actors per round (the fixed scheduler's I_k)", positive)
     max_actors: int = opt(32, "I_max: the most actors any round may get", positive)
