@@ -504,7 +504,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--quick", action="store_true",
                         help="smoke test: 1 seed, 8192 steps, evaluation every 4096 steps "
                              "of 2 episodes, minions 2 epochs")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default 3)")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="how many seeds: FIRST..FIRST+N-1 (default 3)")
+    parser.add_argument("--first-seed", type=int, default=0, metavar="FIRST",
+                        help="the first seed (default 0): fresh seeds check settings chosen "
+                             "on others")
     parser.add_argument("--steps", type=int, default=None,
                         help="env steps a run may take (default 300000)")
     parser.add_argument("--stop-at", type=float, default=None,
@@ -623,6 +627,7 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads(Path(args.table_from).read_text())
         for key in ("task", "seeds", "steps", "stop_at", "threshold", "eval_episodes"):
             setattr(args, key, saved["settings"][key])
+        args.first_seed = saved["settings"].get("first_seed", 0)  # older JSON: seeds from 0
         args.variants = {k: v for k, v in saved["settings"]["variants"].items()}
         args.measured_at = saved["machine"]["time"]
         finish(saved["results"], args)
@@ -648,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
         root = Path(args.runs_root) if args.runs_root else Path(tmp)
         logs = root / "bench-logs"
         logs.mkdir(parents=True, exist_ok=True)
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             for system in results:  # interleaved: every system once per seed
                 result = run_one(system, seed, args, root, logs)
                 results[system].append(result)
@@ -662,13 +667,13 @@ def main(argv: list[str] | None = None) -> int:
 def check_mergeable(saved: dict[str, Any], args: argparse.Namespace) -> None:
     """Refuse to merge runs whose task, length or evaluations differ: one table would
     then compare unlike things."""
-    keys = ("task", "seeds", "steps", "stop_at", "eval_every", "eval_episodes")
-    differ = [f"{k}: {saved['settings'][k]!r} there, {getattr(args, k)!r} here"
-              for k in keys if saved["settings"][k] != getattr(args, k)]
+    keys = ("task", "seeds", "first_seed", "steps", "stop_at", "eval_every", "eval_episodes")
+    differ = [f"{k}: {saved['settings'].get(k, 0)!r} there, {getattr(args, k)!r} here"
+              for k in keys if saved["settings"].get(k, 0) != getattr(args, k)]
     if differ:
         raise SystemExit(f"--merge-into {args.merge_into}: the runs differ ({'; '.join(differ)}); "
-                         "give this command the same --task, --seeds, --steps, --stop-at, "
-                         "--eval-every and --eval-episodes")
+                         "give this command the same --task, --seeds, --first-seed, --steps, "
+                         "--stop-at, --eval-every and --eval-episodes")
 
 
 def finish(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace) -> None:
@@ -676,7 +681,8 @@ def finish(results: dict[str, list[dict[str, Any]]], args: argparse.Namespace) -
     task = TASKS[args.task]
     stop = f", stopped at eval >= {args.stop_at:g}" if args.stop_at is not None else ""
     title = (f"{task.env_id}: time to a deterministic {args.eval_episodes}-episode evaluation "
-             f">= {args.threshold:g}, seeds 0-{args.seeds - 1}, at most {args.steps:,} env "
+             f">= {args.threshold:g}, seeds {args.first_seed}-{args.first_seed + args.seeds - 1}"
+             f", at most {args.steps:,} env "
              f"steps{stop}")
     rows, ratios = summary_rows(results, args), ratio_rows(results, args)
     print()
