@@ -23,6 +23,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -33,7 +34,7 @@ from typing import Any
 from _common import fmt, machine, median, minions_command, table, write_json
 from speed import update_readme
 
-from minions.scheduling.forecast import check_run
+from minions.scheduling.forecast import check_run, seed_spread
 from minions.scheduling.simulator import WorkloadModel
 from minions.scheduling.traces import Trace, load_traces
 
@@ -120,31 +121,6 @@ def per_count(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def seed_noise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """How far one real run is from its own seeds' siblings: for each run, the error of
-    predicting it with the median of the other seeds' real runs at the same N.
-
-    No model that knows only N, the task and the platform can beat a predictor that
-    has seen the other seeds' outcomes at that very N, so the worst of these errors is
-    a floor under any honest whole-run error (with this many seeds per N).
-    """
-    out = []
-    for n in sorted({r["actors"] for r in rows}):
-        mine = [r for r in rows if r["actors"] == n]
-        if len(mine) < 2:
-            continue
-        errors = []
-        for r in mine:
-            others = [o for o in mine if o is not r]
-            errors.append((median([o["real_time_s"] for o in others]) / r["real_time_s"] - 1,
-                           median([o["real_cost"] for o in others]) / r["real_cost"] - 1))
-        out.append({"actors": n, "runs": len(mine),
-                    "rounds": sorted(int(r["real_rounds"]) for r in mine),
-                    "worst_time_error": max((e[0] for e in errors), key=abs),
-                    "worst_cost_error": max((e[1] for e in errors), key=abs)})
-    return out
-
-
 def validate(args: argparse.Namespace) -> int:
     traces = load_traces(Path(args.traces), args.env)
     loads_path = Path(args.traces) / "load.json"
@@ -177,9 +153,10 @@ def validate(args: argparse.Namespace) -> int:
                        for k in ("same_rounds_time_error", "same_rounds_cost_error"))
     load_values = [v[k] for v in loads.values() for k in ("load_1min_start", "load_1min_end")]
     verdict = "met" if worst <= GOAL else "not met"
-    noise = seed_noise(by_count_rows)  # every run is held out once by count
+    noise = [dataclasses.asdict(s) for s in seed_spread(traces)]
     worst_noise = max((abs(r[k]) for r in noise for k in ("worst_time_error",
-                                                          "worst_cost_error")), default=None)
+                                                          "worst_cost_error")
+                       if r[k] is not None), default=None)
     title = (f"{args.env}: simulator against held-out real local runs (fit seeds "
              f"{','.join(map(str, args.fit_seeds))}; {len(traces)} runs; worst error "
              f"{100 * worst:.0f}%, goal +-{100 * GOAL:.0f}%: {verdict}; at the real round "
@@ -188,8 +165,9 @@ def validate(args: argparse.Namespace) -> int:
                 f"; the other seeds' median at the same N misses by up to "
                 f"{100 * worst_noise:.0f}%") + ")")
     noise_header = ["N", "runs", "rounds to the target", "worst time error", "worst cost error"]
-    noise_rows = [[r["actors"], r["runs"], ", ".join(map(str, r["rounds"])),
-                   f"{100 * r['worst_time_error']:+.0f}%", f"{100 * r['worst_cost_error']:+.0f}%"]
+    noise_rows = [[r["actors"], len(r["rounds"]), ", ".join(map(str, r["rounds"])),
+                   f"{100 * r['worst_time_error']:+.0f}%",
+                   "-" if r["worst_cost_error"] is None else f"{100 * r['worst_cost_error']:+.0f}%"]
                   for r in noise]
     noise_title = ("Seed noise: each run predicted by the median of the other seeds' real "
                    "runs at its N")

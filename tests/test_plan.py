@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from minions.cli import main
-from minions.scheduling.forecast import Replay, leave_one_out
+from minions.scheduling.forecast import Replay, leave_one_out, seed_spread
 from minions.scheduling.platform import ACI, FARGATE, LOCAL, ColdStart, platform_for
 from minions.scheduling.simulator import SimEnv, SimSettings, WorkloadModel, simulate
 from minions.scheduling.traces import load_traces
@@ -149,6 +150,7 @@ def test_plan_forecasts_the_shipped_cartpole_run_locally() -> None:
     shipped = len(load_traces(env_id="CartPole-v1"))
     assert shipped >= 2 and len(report["traces"]["runs"]) == shipped
     assert len(report["checks"]) == shipped   # every shipped run predicted from the others
+    assert [s["actors"] for s in report["seed_spread"]] == [1, 2, 4, 8]  # 5 seeds each
 
 
 def test_plan_on_a_cloud_uses_its_cold_starts_and_billing_minimum() -> None:
@@ -262,3 +264,18 @@ def test_the_shipped_cloud_scale_models_are_listed_with_their_platforms() -> Non
     listed = CliRunner().invoke(main, ["scheduler", "list"])
     assert listed.exit_code == 0, listed.output
     assert "Hopper-v5-imax32-fargate.pt" in listed.output
+
+
+def test_seed_spread_is_each_run_against_its_siblings_median(tmp_path: Path) -> None:
+    source = Path(__file__).resolve().parents[1] / "minions" / "scheduling" / "traces"
+    for name, origin in (("a4-x", "cartpole-a4-s0"), ("a4-y", "cartpole-a4-s0"),
+                         ("a2-x", "cartpole-a2-s0")):
+        shutil.copytree(source / origin, tmp_path / name)
+    same = seed_spread(load_traces(tmp_path))
+    assert [(s.actors, s.worst_time_error, s.worst_cost_error) for s in same] == [(4, 0.0, 0.0)]
+    summary = tmp_path / "a4-y" / "summary.json"  # the same run, twice as long
+    data = json.loads(summary.read_text())
+    summary.write_text(json.dumps({**data, "wall_seconds": 2 * data["wall_seconds"]}))
+    [four] = seed_spread(load_traces(tmp_path))
+    # the short run predicted from the long one is 100% off, the long from the short -50%
+    assert four.worst_time_error == pytest.approx(1.0) and four.worst_cost_error == 0.0

@@ -5,13 +5,16 @@ platform and summarises time, cost and rounds as a median with a 10-90%
 interval. `leave_one_out` is the check behind it: each recorded run is
 predicted by a model fitted on the others, replaying that run's own actor
 counts, and compared with what really happened (its wall time and its bill).
-`minions plan` prints both.
+`seed_spread` is the floor under any such check: how far each recorded run
+is from the median of the other runs of its actor count, its seed's luck.
+`minions plan` prints all three.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -137,3 +140,43 @@ def leave_one_out(traces: list[Trace], runs: int = 50) -> list[Check]:
     """Each trace predicted by a model fitted on all the others (none for a single trace)."""
     return [check_run(WorkloadModel.fit(traces[:i] + traces[i + 1:]), trace, runs)
             for i, trace in enumerate(traces) if len(traces) > 1]
+
+
+@dataclass(frozen=True)
+class SeedSpread:
+    """How far the runs of one fixed actor count are from each other."""
+
+    actors: int
+    rounds: tuple[int, ...]
+    """Each run's rounds, sorted."""
+    worst_time_error: float
+    """The largest (by size) error of predicting a run's wall time by the median of the
+    other runs' at the same count: a predictor that has seen those very outcomes."""
+    worst_cost_error: float | None
+    """The same for the bill (None when the runs cost nothing)."""
+
+
+def seed_spread(traces: list[Trace]) -> list[SeedSpread]:
+    """For each actor count that 2 or more runs held fixed, the error of predicting each
+    run by the median of its siblings. No model that knows only the actor count can
+    promise less per run, so this is a floor under `leave_one_out`'s errors."""
+    by_count: dict[int, list[Trace]] = {}
+    for trace in traces:
+        counts = {r.actors for r in trace.rounds}
+        if len(counts) == 1:
+            by_count.setdefault(counts.pop(), []).append(trace)
+    out = []
+    for n, runs in sorted(by_count.items()):
+        if len(runs) < 2:
+            continue
+        time_errors, cost_errors = [], []
+        for run in runs:
+            others = [o for o in runs if o is not run]
+            time_errors.append(statistics.median(o.wall_seconds for o in others)
+                               / run.wall_seconds - 1)
+            if run.cost > 0:
+                cost_errors.append(statistics.median(o.cost for o in others) / run.cost - 1)
+        out.append(SeedSpread(n, tuple(sorted(len(r.rounds) for r in runs)),
+                              max(time_errors, key=abs),
+                              max(cost_errors, key=abs) if cost_errors else None))
+    return out

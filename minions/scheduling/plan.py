@@ -20,7 +20,14 @@ from minions.backend_tables import open_backend
 from minions.config import Config, RunConfig
 from minions.errors import ConfigError, TraceError
 from minions.scheduling.base import load_scheduler
-from minions.scheduling.forecast import Check, Forecast, forecast, leave_one_out
+from minions.scheduling.forecast import (
+    Check,
+    Forecast,
+    SeedSpread,
+    forecast,
+    leave_one_out,
+    seed_spread,
+)
 from minions.scheduling.platform import Platform, platform_for
 from minions.scheduling.simulator import SimEnv, SimSettings, WorkloadModel
 from minions.scheduling.traces import SHIPPED, Trace, load_traces
@@ -44,6 +51,8 @@ class Plan:
     trace_dir: Path
     model: WorkloadModel
     checks: list[Check]
+    spread: list[SeedSpread]
+    """The recorded runs' own seed-to-seed spread at each fixed actor count."""
     differences: list[str]
     """Workload keys whose value differs from the traces' (the forecast assumes theirs)."""
     notes: list[str]
@@ -109,6 +118,7 @@ def make_plan(config: Config, traces_dir: Path | None, runs: int = 200,
         scheduler=run.scheduler, max_actors=run.max_actors, target=float(target),
         budget=run.budget, forecast=result, traces=traces, trace_dir=folder, model=model,
         checks=leave_one_out(traces, check_runs) if check_runs else [],
+        spread=seed_spread(traces),
         differences=workload_differences(dataclasses.asdict(workload), traces), notes=notes)
 
 
@@ -218,6 +228,13 @@ def render(plan: Plan) -> list[str]:
     else:
         lines.append("how well the traces predict real runs: not checked (one recorded run; "
                      "record more to check)")
+    if plan.spread:
+        worst = max(plan.spread, key=lambda s: abs(s.worst_time_error))
+        lines.append(
+            "  seed luck: a recorded run's time is up to "
+            f"{100 * abs(worst.worst_time_error):.0f}% from the median of the other runs at "
+            f"its actor count ({worst.actors} actors: rounds "
+            f"{', '.join(map(str, worst.rounds))}); no forecast of one run can be surer")
     lines += [f"note: {n}" for n in plan.notes]
     return lines
 
@@ -241,5 +258,6 @@ def plan_json(plan: Plan) -> dict[str, Any]:
         "checks": [{"run_id": c.run_id, "actors": c.actors, "real_time_s": c.real_time_s,
                     "predicted_time_s": c.predicted.time_s.median, "real_cost": c.real_cost,
                     "predicted_cost": c.predicted.cost.median} for c in plan.checks],
+        "seed_spread": [dataclasses.asdict(x) for x in plan.spread],
         "differences": plan.differences, "notes": plan.notes,
     }
