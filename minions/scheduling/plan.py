@@ -234,7 +234,8 @@ def render(plan: Plan) -> list[str]:
             "  seed luck: a recorded run's time is up to "
             f"{100 * abs(worst.worst_time_error):.0f}% from the median of the other runs at "
             f"its actor count ({worst.actors} actors: rounds "
-            f"{', '.join(map(str, worst.rounds))}); no forecast of one run can be surer")
+            f"{', '.join(map(str, worst.rounds))}); no forecast from the actor count "
+            "alone can be surer of one run")
     lines += [f"note: {n}" for n in plan.notes]
     return lines
 
