@@ -40,6 +40,7 @@ import os
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 from _common import busy_note, median, table
@@ -101,7 +102,8 @@ def optimizer_worker(repeats: int) -> None:
     print(TAG + json.dumps({name: median(t[1:]) for name, t in times.items()}), flush=True)
 
 
-def update_with_a_spinner_from_epoch_2(update: Any, threads: int, fitted: bool) -> float:
+def update_with_a_spinner_from_epoch_2(update: Callable[[Callable[[], None]], object],
+                                      threads: int, fitted: bool) -> float:
     """Time one update (`update(between_epochs)`) where another process starts spinning
     on a core after the first epoch, as a process that starts mid-update does; `fitted`:
     the runtime's FittedThreads re-fits the threads between epochs, else they stay."""
