@@ -41,6 +41,17 @@ def _window(share: CpuShare, seconds: float, work: threading.Thread | None = Non
     return share.others
 
 
+def _settle(share: CpuShare, quiet: float = 0.3, within_s: float = 20.0) -> None:
+    """Wait until a window sees the machine quiet. The lock keeps other tests away, but
+    not the processes an earlier test left exiting: a 50 ms probe in CI once read one
+    of those as a busy core (1 thread of 2)."""
+    deadline = time.monotonic() + within_s
+    while _window(share, 0.3) > quiet:
+        assert time.monotonic() < deadline, (
+            f"other processes kept {share.others:.2f} CPUs busy for {within_s:.0f} s: "
+            "the test needs a quiet machine")
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to share one")
 def test_a_busy_core_costs_the_learner_a_thread(spinner: subprocess.Popen[bytes]) -> None:
     share = CpuShare()
@@ -57,6 +68,7 @@ def test_a_busy_core_costs_the_learner_a_thread(spinner: subprocess.Popen[bytes]
 def test_the_functions_own_work_is_not_contention() -> None:
     """Its own threads are what it is measuring for: they must not count as others'."""
     share = CpuShare()
+    _settle(share)
     baseline = _window(share, 0.5)
 
     def spin() -> None:
@@ -83,11 +95,12 @@ def test_contention_that_starts_inside_a_call_is_met_at_the_next_epoch() -> None
     threads = [0]
     share = CpuShare()
     limit = len(share.cpus)
+    _settle(share)  # the fit on entering uses this quiet window, not a 50 ms probe
     fitted = FittedThreads(share, limit, lambda n: threads.__setitem__(0, n),
                            lambda: threads[0])
     with fitted:
-        assert threads[0] == limit  # the probe saw the machine quiet
-        time.sleep(0.3)             # epoch 1, quiet
+        assert threads[0] == limit, share.others
+        time.sleep(0.6)             # epoch 1, quiet
         fitted.refit()
         assert threads[0] == limit
         spinner = subprocess.Popen(SPIN)
