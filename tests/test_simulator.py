@@ -18,6 +18,7 @@ from minions.config import load_config
 from minions.errors import TraceError
 from minions.scheduling import load_scheduler
 from minions.scheduling.model import SchedulerModel, SchedulerNet, load_model
+from minions.scheduling.platform import platform_for
 from minions.scheduling.ppo import SchedulerPPO
 from minions.scheduling.simulator import (
     SimEnv,
@@ -114,6 +115,21 @@ def test_theil_sen_ignores_a_stalled_round() -> None:
     y = 0.1 + 0.05 * x
     y[3] = 9.0   # another process stalled one round
     assert theil_sen(x, y) == pytest.approx((0.1, 0.05), abs=1e-9)
+
+
+def test_a_cloud_vcpu_scales_the_whole_free_core_call() -> None:
+    """Hopper's actor line has a negative intercept (contention's curvature on 2 cores):
+    a vCPU twice as fast must halve the call on a free core, not the slope alone."""
+    m = WorkloadModel.fit(load_traces(env_id="Hopper-v5"))
+    assert m.actor_call[0] < 0 < m.actor_call[1]   # the case this guards
+    free = [r.actor_time_max for t in load_traces(env_id="Hopper-v5") for r in t.rounds
+            if r.new_actors == 0 and r.actors <= 2]
+    assert m.free_actor_call() == pytest.approx(float(np.median(free)), rel=0.05)
+    aci = platform_for("azure")
+    assert aci is not None
+    actor = {speed: m.round_time(8, 0, platform=aci.with_speed(speed))[2]
+             for speed in (1.0, 2.0)}
+    assert actor[2.0] == pytest.approx(actor[1.0] / 2, rel=1e-9)
 
 
 def test_env_passes_the_gymnasium_checker() -> None:

@@ -199,8 +199,9 @@ def render(plan: Plan) -> list[str]:
         f"(backend {', '.join(sorted({t.backend for t in plan.traces}))}, "
         f"{m.cores if m.cores else 'unknown'} cores), actor counts "
         f"{', '.join(str(c) for c in m.counts)}",
-        f"  actor call {m.actor_call[0]:.3f} s + {1e6 * m.actor_call[1]:.1f} us per env step "
-        f"on a free core, {m.steps_per_actor} steps a round; learner {m.learner_call[0]:.3f} "
+        f"  actor call {m.free_actor_call():.3f} s for its {m.steps_per_actor} steps on a "
+        f"free core, +{m.actor_call[1] * m.steps_per_actor:.3f} s for each actor per core beyond "
+        f"one; learner {m.learner_call[0]:.3f} "
         f"s + {1e6 * m.learner_call[1]:.1f} us per sample; {m.bytes_per_step:.0f} bytes per "
         "step to the learner",
     ]

@@ -135,6 +135,19 @@ class WorkloadModel:
     """A run's time outside its rounds (opening the backend, teardown): the median of
     the recorded wall times less their rounds."""
 
+    def free_actor_call(self) -> float:
+        """The slowest actor's call of steps_per_actor steps on a free core.
+
+        A cloud vCPU's speed scales this less the line's intercept, the call's overhead;
+        but where every actor steps the same count, only contention moves x, and the
+        intercept takes up the curvature of contention on the recording machine (8
+        actors on 2 cores are a little slower than 4x one): it comes out negative on the
+        shipped traces (CartPole -0.010 s, Hopper -0.165 s), while the line at one free
+        core matches the uncontended rounds' median within 2% (Hopper 0.581 s against
+        0.574 s). A negative overhead counts as none, so the speed scales the whole
+        call, not the slope alone."""
+        return max(1e-3, self.actor_call[0] + self.actor_call[1] * self.steps_per_actor)
+
     def contention(self, n: int) -> float:
         """How much slower each of n one-vCPU actors runs on the recording machine."""
         if self.cores is None:
@@ -281,12 +294,14 @@ class WorkloadModel:
         traces, with their launch times)."""
         steps = self.steps_per_actor
         if platform is None or platform.shared_cores:
-            squeeze = self.contention(n)
+            actor_max = max(1e-3, self.actor_call[0] + self.actor_call[1] * steps
+                            * self.contention(n))
             extra = 0.0
-        else:
-            squeeze = 1.0 / platform.vcpu_speed
+        else:  # its own vCPU: the call on a free core, its steps at the vCPU's speed
+            free = self.free_actor_call()
+            overhead = min(max(0.0, self.actor_call[0]), free)
+            actor_max = overhead + (free - overhead) / platform.vcpu_speed
             extra = platform.transfer_s(n * steps * self.bytes_per_step) + platform.call_latency_s
-        actor_max = max(1e-3, self.actor_call[0] + self.actor_call[1] * steps * squeeze)
         # the mean actor is below the slowest one as much as the recorded lines say
         spread = _line(self.actor_time_mean, n) / _line(self.actor_time_max, n)
         learner = max(1e-3, self.learner_call[0] + self.learner_call[1] * n * steps) + extra
