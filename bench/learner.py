@@ -17,6 +17,12 @@ printed before each:
             process spinning on one core; then on 2 threads with the spinner
             starting after the first epoch, the threads kept for the call or
             re-fitted between epochs (minions.runtime.cpus.FittedThreads).
+            `threads` and `small` also time the update as the runtime runs it:
+            up to 2 threads, the count its ThreadChoice timed fastest in the
+            first update (the median includes that one); `small` also with the
+            free CPUs alone deciding (the runtime before ThreadChoice), quiet and
+            beside a process busy half of every 10 ms: medians of HALF_PAIRS
+            interleaved processes' medians.
   optimizer one optimizer step (clip the gradients' norm, then Adam) on the
             2 x 64 Hopper policy (bench/speed.py's minions-fast), 1 thread:
             torch.optim.Adam(fused=True) + clip_grad_norm_ over the parameters,
@@ -41,11 +47,19 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from _common import busy_note, median, table
 
+if TYPE_CHECKING:
+    from minions.runtime.cpus import ThreadChoice
+
 SPIN = [sys.executable, "-c", "while True: pass"]
+HALF_SPIN = [sys.executable, "-c", "import time\nwhile True:\n    end = time.monotonic() + 0.005\n"
+             "    while time.monotonic() < end: pass\n    time.sleep(0.005)"]
+"""A process busy half of every 10 ms: /proc/stat reads it as about 0.4 of a core, which
+rounds to 2 free CPUs of 2, and a 2-thread update still waits at its barriers."""
+HALF_PAIRS = 5
 TAG = "LEARNER_RESULT "
 
 
@@ -133,6 +147,22 @@ def update_with_a_spinner_from_epoch_2(update: Callable[[Callable[[], None]], ob
             proc.wait()
 
 
+def update_on_chosen_threads(update: Callable[[Callable[[], None]], object], limit: int,
+                             choice: ThreadChoice) -> float:
+    """Time one update as the runtime runs it on a quiet machine: FittedThreads with the
+    learner's ThreadChoice (kept across updates), on at most `limit` threads."""
+    import torch
+
+    from minions.runtime.cpus import CpuShare, FittedThreads
+
+    fit = FittedThreads(CpuShare(), limit, torch.set_num_threads, torch.get_num_threads,
+                        choice)
+    with fit:
+        started = time.perf_counter()
+        update(fit.refit)
+        return time.perf_counter() - started
+
+
 def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
            mid: str = "") -> None:
     """In the subprocess: time `repeats` updates, print one tagged JSON line."""
@@ -163,7 +193,18 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
     optimizer = make_optimizer(model, cfg)
     ppo_update(model, optimizer, batch, cfg, 0.0, 0)  # warm-up
     times = []
+    if mid in ("chosen", "fit-only"):
+        from minions.runtime.cpus import ThreadChoice
+
+        # chosen: the first update times the counts, the others keep one; fit-only: the
+        # free CPUs alone, as the runtime chose before ThreadChoice
+        choice = ThreadChoice(recheck=0 if mid == "fit-only" else 25)
     for seed in range(1, repeats + 1):
+        if mid in ("chosen", "fit-only"):
+            times.append(update_on_chosen_threads(
+                lambda hook, seed=seed: ppo_update(model, optimizer, batch, cfg, 0.0, seed,
+                                                   hook), threads, choice))
+            continue
         if mid:
             times.append(update_with_a_spinner_from_epoch_2(
                 lambda hook, seed=seed: ppo_update(model, optimizer, batch, cfg, 0.0, seed,
@@ -184,12 +225,13 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
 
 
 def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: bool = False,
-            passive: bool = False, profile: bool = False, mid: str = "") -> dict[str, Any]:
+            passive: bool = False, profile: bool = False, mid: str = "",
+            half: bool = False) -> dict[str, Any]:
     env = dict(os.environ)
     if passive:
         env["OMP_WAIT_POLICY"] = "PASSIVE"
     load = os.getloadavg()[0]
-    spinner = subprocess.Popen(SPIN) if spin else None
+    spinner = subprocess.Popen(HALF_SPIN if half else SPIN) if spin or half else None
     try:
         if spinner is not None:
             time.sleep(0.5)
@@ -220,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--minibatch", type=int, default=64, help=argparse.SUPPRESS)
-    parser.add_argument("--mid", default="", choices=("", "fixed", "fitted"),
+    parser.add_argument("--mid", default="", choices=("", "fixed", "fitted", "chosen",
+                                                      "fit-only"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -239,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
         for name, threads, spin, passive in cases:
             r = measure("threads", threads, args.repeats, spin=spin, passive=passive)
             rows.append([name, f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
+        r = measure("threads", 2, args.repeats, mid="chosen")
+        rows.append(["up to 2 threads, timed and chosen, quiet", f"{r['median_s']:.3f}",
+                     f"{r['load1']:.2f}"])
         print(table("CartPole-sized update (default preset), median s", ["case", "s", "load1"],
                     rows))
     if args.task in ("minibatch", "all"):
@@ -257,6 +303,18 @@ def main(argv: list[str] | None = None) -> int:
                 r = measure("small", threads, args.repeats, spin=spin)
                 rows.append([threads, "a core spinning" if spin else "quiet",
                              f"{r['median_s']:.3f}", f"{r['load1']:.2f}"])
+        for half in (False, True):
+            # a process per measurement, the two interleaved HALF_PAIRS times: what the
+            # choice times varies from process to process with the bursts' phase
+            runs: dict[str, list[dict[str, Any]]] = {"fit-only": [], "chosen": []}
+            for _ in range(HALF_PAIRS):
+                for mid, seen in runs.items():
+                    seen.append(measure("small", 2, args.repeats, mid=mid, half=half))
+            for mid, seen in runs.items():
+                rows.append([f"up to 2, {'free CPUs only' if mid == 'fit-only' else 'chosen'}",
+                             "half a core busy" if half else "quiet",
+                             f"{median([r['median_s'] for r in seen]):.3f}",
+                             f"{median([r['load1'] for r in seen]):.2f}"])
         for mid in ("fixed", "fitted"):  # the spinner starts after epoch 1
             r = measure("small", 2, args.repeats, mid=mid)
             rows.append([f"2, {'re-fitted' if mid == 'fitted' else 'kept'} between epochs",

@@ -98,37 +98,117 @@ class CpuShare:
         return max(1, min(limit, math.floor(free + 0.5)))
 
 
+class ThreadChoice:
+    """Which thread count, of those the free CPUs allow, runs this learner's epochs
+    fastest: timed, not assumed.
+
+    /proc/stat sees a process that is busy in bursts as a fraction of a core: one busy
+    half of every 10 ms reads as 0.2 to 0.4 CPUs, so 2 of 2 CPUs count as free, and a
+    2-thread update still waits at every barrier for the thread that is not running
+    (`bench/learner.py small`, docs/design.md). On a quiet machine the two counts are
+    about level for Hopper's 2 x 64 net, and a second thread pays for a larger one (a
+    CNN). So once per `recheck` calls (and whenever
+    the free CPUs allow a count it has not timed) a call times `TIMED_EPOCHS` epochs
+    of each candidate, the cap and its halvings down to 1, in turn (2, 1, 2, 1: a
+    burst of contention falls on both), and runs the rest of the call and the calls
+    after it on the one whose epochs took least in all. The timed epochs are epochs 2
+    and on, which lie between two `FittedThreads.refit`s; the first one also holds the
+    update's preparation. Epochs of one call are the same work, so they compare; a
+    call whose free CPUs change while it times gives up and times again in the next.
+    """
+
+    TIMED_EPOCHS = 2
+
+    def __init__(self, recheck: int = 25) -> None:
+        self.recheck = recheck
+        """Calls between timings (0: never time, run on every free CPU)."""
+        self.best: dict[int, int] = {}
+        """cap -> the fastest count timed under it."""
+        self.timed: dict[int, float] = {}
+        """Thread count -> seconds of its timed epochs, in the current or last timing."""
+        self._age: dict[int, int] = {}
+        self._plan: list[int] = []
+        """The thread counts of the timed epochs still to run (empty: not timing)."""
+        self._cap = 0
+
+    @staticmethod
+    def candidates(cap: int) -> list[int]:
+        """cap, cap // 2, ... down to 1."""
+        counts = [cap]
+        while counts[-1] > 1:
+            counts.append(counts[-1] // 2)
+        return counts
+
+    def start(self, cap: int) -> int:
+        """A call begins with `cap` threads free: the count its first epoch runs on."""
+        self._cap = cap
+        age = self._age.get(cap, self.recheck)
+        self._age[cap] = age + 1
+        self._plan = []
+        if self.recheck > 0 and cap > 1 and age >= self.recheck:
+            self._plan = self.candidates(cap) * self.TIMED_EPOCHS
+            self.timed = dict.fromkeys(self.candidates(cap), 0.0)
+        return self.best.get(cap, cap)
+
+    def next(self, cap: int, ran: int, seconds: float | None) -> int:
+        """An epoch ended that ran on `ran` threads for `seconds` (None: not a timed
+        epoch); `cap` threads are free now. The count for the next epoch."""
+        if cap != self._cap:  # the machine changed under the timing: not comparable, and
+            self._cap, self._plan = cap, []  # still due in the next call
+            return self.best.get(cap, cap)
+        if not self._plan:
+            return self.best.get(cap, cap)
+        if seconds is not None and ran == self._plan[0] and ran in self.timed:
+            self.timed[ran] += seconds
+            self._plan.pop(0)
+        if self._plan:
+            return self._plan[0]
+        best = min(self.timed, key=self.timed.__getitem__)
+        log.info("learning on %d of %d free thread(s): %d epochs took %s", best, cap,
+                 self.TIMED_EPOCHS,
+                 ", ".join(f"{t:.3f} s on {n}" for n, t in sorted(self.timed.items())))
+        self.best[cap], self._age[cap] = best, 0
+        return best
+
+
 class FittedThreads:
     """A learn call's torch threads, fitted to the free CPUs at its start and again at
-    every `refit` (between epochs), each time from the window since the last fit.
+    every `refit` (between epochs), each time from the window since the last fit, and
+    among the counts those allow, the one `ThreadChoice` timed fastest.
 
         with fitted:                       # fit, then measure
             update(between_epochs=fitted.refit)
     """
 
     def __init__(self, share: CpuShare, limit: int, set_threads: Callable[[int], None],
-                 get_threads: Callable[[], int]) -> None:
+                 get_threads: Callable[[], int], choice: ThreadChoice | None = None) -> None:
         self.share = share
         self.limit = limit
+        self.choice = choice or ThreadChoice()
         self._set = set_threads
         self._get = get_threads
+        self._epoch_started: float | None = None
 
-    def fit(self) -> int:
-        threads = self.share.threads(self.limit)
+    def _use(self, threads: int) -> None:
         if threads != self._get():
-            log.info("learning on %d thread(s): %.1f of %d CPUs were busy with other "
-                     "processes", threads, self.share.others or 0.0, len(self.share.cpus))
+            log.info("learning on %d thread(s) of %d: %.1f of %d CPUs were busy with other "
+                     "processes", threads, self.limit, self.share.others or 0.0,
+                     len(self.share.cpus))
             self._set(threads)
-        return threads
 
     def refit(self) -> None:
         """Close the window, fit the threads to what it saw, open the next one."""
+        now = time.monotonic()
+        seconds = None if self._epoch_started is None else now - self._epoch_started
         self.share.end()
-        self.fit()
+        ran = self._get()
+        self._use(self.choice.next(self.share.threads(self.limit), ran, seconds))
         self.share.begin()
+        self._epoch_started = time.monotonic()
 
     def __enter__(self) -> FittedThreads:
-        self.fit()
+        self._use(self.choice.start(self.share.threads(self.limit)))
+        self._epoch_started = None  # the first epoch holds the update's preparation
         self.share.begin()
         return self
 

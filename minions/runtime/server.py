@@ -22,7 +22,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from minions import serde, wire
 from minions.errors import ConfigError, WireError, WorkloadError
 from minions.protocol import LearnResult, LearnTask
-from minions.runtime.cpus import CpuShare, FittedThreads
+from minions.runtime.cpus import CpuShare, FittedThreads, ThreadChoice
 from minions.runtime.faults import FaultPlan
 from minions.runtime.functions import (
     ActorFunction,
@@ -78,6 +78,7 @@ class FunctionServicer(pb_grpc.FunctionServicer):
                                     settings.max_envs, settings.max_call_steps)
         self._learner = LearnerFunction(settings.env_modules, settings.env_path, self.faults)
         self._cpus = CpuShare()
+        self._thread_choice = ThreadChoice()
 
     def _serves(self, role: str, context: grpc.ServicerContext) -> None:
         if self.settings.boot_token:
@@ -139,9 +140,10 @@ class FunctionServicer(pb_grpc.FunctionServicer):
 
     def _learn_on_free_cpus(self, task: LearnTask, received: float) -> LearnResult:
         """The update on as many torch threads as the function's vCPUs, cut to the CPUs
-        other processes left free during the last epoch (minions.runtime.cpus)."""
+        other processes left free during the last epoch, or fewer where fewer were timed
+        faster (minions.runtime.cpus)."""
         with FittedThreads(self._cpus, self.settings.threads, set_threads,
-                           torch.get_num_threads) as fitted:
+                           torch.get_num_threads, self._thread_choice) as fitted:
             return self._learner.learn(task, received, between_epochs=fitted.refit)
 
     def Shutdown(self, request: pb.ShutdownRequest, context: grpc.ServicerContext
