@@ -117,17 +117,19 @@ def optimizer_worker(repeats: int) -> None:
 
 
 def update_with_a_spinner_from_epoch_2(update: Callable[[Callable[[], None]], object],
-                                      threads: int, fitted: bool) -> float:
+                                      threads: int, fitted: bool, epochs: int) -> float:
     """Time one update (`update(between_epochs)`) where another process starts spinning
     on a core after the first epoch, as a process that starts mid-update does; `fitted`:
     the runtime's FittedThreads re-fits the threads between epochs, else they stay."""
     import torch
 
-    from minions.runtime.cpus import CpuShare, FittedThreads
+    from minions.runtime.cpus import CpuShare, FittedThreads, ThreadChoice
 
     torch.set_num_threads(threads)
     time.sleep(0.3)  # the last update's spinner is gone: the probe sees a quiet machine
-    fit = FittedThreads(CpuShare(), threads, torch.set_num_threads, torch.get_num_threads)
+    # the free CPUs alone (no timing of counts): what this case measures is the re-fit
+    fit = FittedThreads(CpuShare(), threads, torch.set_num_threads, torch.get_num_threads,
+                        epochs, ThreadChoice(recheck=0))
     spinner: list[subprocess.Popen[bytes]] = []
 
     def between_epochs() -> None:
@@ -148,7 +150,7 @@ def update_with_a_spinner_from_epoch_2(update: Callable[[Callable[[], None]], ob
 
 
 def update_on_chosen_threads(update: Callable[[Callable[[], None]], object], limit: int,
-                             choice: ThreadChoice) -> float:
+                             choice: ThreadChoice, epochs: int) -> float:
     """Time one update as the runtime runs it on a quiet machine: FittedThreads with the
     learner's ThreadChoice (kept across updates), on at most `limit` threads."""
     import torch
@@ -156,7 +158,7 @@ def update_on_chosen_threads(update: Callable[[Callable[[], None]], object], lim
     from minions.runtime.cpus import CpuShare, FittedThreads
 
     fit = FittedThreads(CpuShare(), limit, torch.set_num_threads, torch.get_num_threads,
-                        choice)
+                        epochs, choice)
     with fit:
         started = time.perf_counter()
         update(fit.refit)
@@ -203,12 +205,13 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
         if mid in ("chosen", "fit-only"):
             times.append(update_on_chosen_threads(
                 lambda hook, seed=seed: ppo_update(model, optimizer, batch, cfg, 0.0, seed,
-                                                   hook), threads, choice))
+                                                   hook), threads, choice, cfg.epochs))
             continue
         if mid:
             times.append(update_with_a_spinner_from_epoch_2(
                 lambda hook, seed=seed: ppo_update(model, optimizer, batch, cfg, 0.0, seed,
-                                                   hook), threads, fitted=mid == "fitted"))
+                                                   hook), threads, fitted=mid == "fitted",
+                epochs=cfg.epochs))
             continue
         started = time.perf_counter()
         ppo_update(model, optimizer, batch, cfg, 0.0, seed)

@@ -97,7 +97,7 @@ def test_contention_that_starts_inside_a_call_is_met_at_the_next_epoch() -> None
     limit = len(share.cpus)
     _settle(share)  # the fit on entering uses this quiet window, not a 50 ms probe
     fitted = FittedThreads(share, limit, lambda n: threads.__setitem__(0, n),
-                           lambda: threads[0], ThreadChoice(recheck=0))  # contention only
+                           lambda: threads[0], 4, ThreadChoice(recheck=0))  # contention only
     with fitted:
         assert threads[0] == limit, share.others
         time.sleep(0.6)             # epoch 1, quiet
@@ -119,7 +119,7 @@ def test_contention_that_starts_inside_a_call_is_met_at_the_next_epoch() -> None
 def _epochs(choice: ThreadChoice, cap: int, seconds_on: dict[int, float], epochs: int
             ) -> list[int]:
     """The thread counts of one call's epochs, epoch k taking seconds_on[threads]."""
-    ran = [choice.start(cap)]
+    ran = [choice.start(cap, epochs)]
     for k in range(1, epochs):
         ran.append(choice.next(cap, ran[-1], None if k == 1 else seconds_on[ran[-1]]))
     return ran
@@ -150,7 +150,7 @@ def test_four_cpus_time_four_two_and_one() -> None:
 
 def test_a_change_of_free_cpus_abandons_the_timing_until_the_next_call() -> None:
     choice = ThreadChoice()
-    assert choice.start(2) == 2
+    assert choice.start(2, 10) == 2
     assert choice.next(2, 2, None) == 2
     assert choice.next(1, 2, 0.5) == 1   # another process took a core: no timing under it
     assert choice.next(1, 1, 0.05) == 1
@@ -163,6 +163,19 @@ def test_one_free_cpu_or_recheck_0_never_times() -> None:
     assert _epochs(ThreadChoice(), 1, {1: 0.05}, 5) == [1] * 5
     never = ThreadChoice(recheck=0)
     assert _epochs(never, 2, {2: 0.09, 1: 0.05}, 5) == [2] * 5 and never.best == {}
+
+
+def test_the_timing_fits_the_calls_epochs() -> None:
+    """CartPole's and Atari's 4 epochs time one each of 2 and 1 (epochs 2 and 3) and
+    choose for epoch 4; 3 epochs have one timed window for two counts and time none, so
+    no call is left with an unfinished timing that runs an epoch on the slower count."""
+    four = ThreadChoice()
+    assert _epochs(four, 2, {2: 0.09, 1: 0.05}, 4) == [2, 2, 1, 1]
+    assert four.best == {2: 1} and four.timed == {2: 0.09, 1: 0.05}
+    three = ThreadChoice()
+    for _ in range(3):
+        assert _epochs(three, 2, {2: 0.04, 1: 0.09}, 3) == [2, 2, 2]
+    assert three.best == {}
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to choose from")
@@ -211,7 +224,8 @@ def test_a_real_update_times_both_counts_and_its_arithmetic_stays_the_same() -> 
     try:
         torch.set_num_threads(2)
         chosen = copy.deepcopy(base)
-        fitted = FittedThreads(share, 2, set_threads, torch.get_num_threads, choice)
+        fitted = FittedThreads(share, 2, set_threads, torch.get_num_threads, cfg.epochs,
+                               choice)
         with fitted:
             ppo_update(chosen, make_optimizer(chosen, cfg), batch, cfg, 0.0, seed=1,
                        between_epochs=between_epochs)

@@ -107,14 +107,15 @@ class ThreadChoice:
     2-thread update still waits at every barrier for the thread that is not running
     (`bench/learner.py small`, docs/design.md). On a quiet machine the two counts are
     about level for Hopper's 2 x 64 net, and a second thread pays for a larger one (a
-    CNN). So once per `recheck` calls (and whenever
-    the free CPUs allow a count it has not timed) a call times `TIMED_EPOCHS` epochs
-    of each candidate, the cap and its halvings down to 1, in turn (2, 1, 2, 1: a
-    burst of contention falls on both), and runs the rest of the call and the calls
-    after it on the one whose epochs took least in all. The timed epochs are epochs 2
-    and on, which lie between two `FittedThreads.refit`s; the first one also holds the
-    update's preparation. Epochs of one call are the same work, so they compare; a
-    call whose free CPUs change while it times gives up and times again in the next.
+    CNN). So once per `recheck` calls (and whenever the free CPUs allow a count it has
+    not timed) a call times up to `TIMED_EPOCHS` epochs of each candidate, the cap and
+    its halvings down to 1, in turn (2, 1, 2, 1: a burst of contention falls on both),
+    and runs the rest of the call and the calls after it on the one whose epochs took
+    least in all. The timed epochs are epochs 2
+    and on, which lie between two `FittedThreads.refit`s (the first one also holds the
+    update's preparation, the last its wrap-up), so 10 epochs time 2 each of 2 and 1,
+    4 epochs 1 each, and 3 none. Epochs of one call are the same work, so they compare;
+    a call whose free CPUs change while it times gives up and times again in the next.
     """
 
     TIMED_EPOCHS = 2
@@ -139,15 +140,20 @@ class ThreadChoice:
             counts.append(counts[-1] // 2)
         return counts
 
-    def start(self, cap: int) -> int:
-        """A call begins with `cap` threads free: the count its first epoch runs on."""
+    def start(self, cap: int, epochs: int) -> int:
+        """A call of `epochs` epochs begins with `cap` threads free: the count its first
+        epoch runs on. Its epochs 2 to epochs - 1 can be timed (the last one ends with
+        the update's wrap-up): each candidate gets as many as fit, up to TIMED_EPOCHS,
+        and a call with fewer than one each times nothing."""
         self._cap = cap
         age = self._age.get(cap, self.recheck)
         self._age[cap] = age + 1
         self._plan = []
-        if self.recheck > 0 and cap > 1 and age >= self.recheck:
-            self._plan = self.candidates(cap) * self.TIMED_EPOCHS
-            self.timed = dict.fromkeys(self.candidates(cap), 0.0)
+        counts = self.candidates(cap)
+        each = min(self.TIMED_EPOCHS, (epochs - 2) // len(counts))
+        if self.recheck > 0 and cap > 1 and age >= self.recheck and each >= 1:
+            self._plan = counts * each
+            self.timed = dict.fromkeys(counts, 0.0)
         return self.best.get(cap, cap)
 
     def next(self, cap: int, ran: int, seconds: float | None) -> int:
@@ -164,8 +170,7 @@ class ThreadChoice:
         if self._plan:
             return self._plan[0]
         best = min(self.timed, key=self.timed.__getitem__)
-        log.info("learning on %d of %d free thread(s): %d epochs took %s", best, cap,
-                 self.TIMED_EPOCHS,
+        log.info("learning on %d of %d free thread(s): their timed epochs took %s", best, cap,
                  ", ".join(f"{t:.3f} s on {n}" for n, t in sorted(self.timed.items())))
         self.best[cap], self._age[cap] = best, 0
         return best
@@ -181,9 +186,11 @@ class FittedThreads:
     """
 
     def __init__(self, share: CpuShare, limit: int, set_threads: Callable[[int], None],
-                 get_threads: Callable[[], int], choice: ThreadChoice | None = None) -> None:
+                 get_threads: Callable[[], int], epochs: int,
+                 choice: ThreadChoice | None = None) -> None:
         self.share = share
         self.limit = limit
+        self.epochs = epochs
         self.choice = choice or ThreadChoice()
         self._set = set_threads
         self._get = get_threads
@@ -207,7 +214,7 @@ class FittedThreads:
         self._epoch_started = time.monotonic()
 
     def __enter__(self) -> FittedThreads:
-        self._use(self.choice.start(self.share.threads(self.limit)))
+        self._use(self.choice.start(self.share.threads(self.limit), self.epochs))
         self._epoch_started = None  # the first epoch holds the update's preparation
         self.share.begin()
         return self

@@ -143,7 +143,8 @@ class FunctionServicer(pb_grpc.FunctionServicer):
         other processes left free during the last epoch, or fewer where fewer were timed
         faster (minions.runtime.cpus)."""
         with FittedThreads(self._cpus, self.settings.threads, set_threads,
-                           torch.get_num_threads, self._thread_choice) as fitted:
+                           torch.get_num_threads, task.workload.epochs,
+                           self._thread_choice) as fitted:
             return self._learner.learn(task, received, between_epochs=fitted.refit)
 
     def Shutdown(self, request: pb.ShutdownRequest, context: grpc.ServicerContext
