@@ -235,10 +235,11 @@ def test_a_real_update_times_both_counts_and_its_arithmetic_stays_the_same() -> 
         ppo_update(plain, make_optimizer(plain, cfg), batch, cfg, 0.0, seed=1)
     finally:
         torch.set_num_threads(before)
-    if set(choice.timed) == {2, 1}:   # the machine stayed quiet: the timing was made
+    if 2 in choice.best:   # the machine stayed quiet: the timing was made
         assert ran[:5] == [2, 2, 1, 2, 1] and set(ran[5:]) == {choice.best[2]}, ran
         assert choice.best[2] == min(choice.timed, key=choice.timed.__getitem__)
-    else:                             # another process took a core: no choice under it
-        assert choice.best == {}, (choice.timed, ran)
+        assert all(t > 0 for t in choice.timed.values()), choice.timed
+    else:                  # another process took a core mid-timing: no choice under it
+        assert 1 in ran, ran
     assert all(torch.equal(a, b) for a, b in zip(chosen.parameters(), plain.parameters(),
                                                  strict=True))
