@@ -151,8 +151,8 @@ def update_with_a_spinner_from_epoch_2(update: Callable[[Callable[[], None]], ob
 
 def update_on_chosen_threads(update: Callable[[Callable[[], None]], object], limit: int,
                              choice: ThreadChoice, epochs: int) -> float:
-    """Time one update as the runtime runs it on a quiet machine: FittedThreads with the
-    learner's ThreadChoice (kept across updates), on at most `limit` threads."""
+    """Time one update as the runtime runs it: FittedThreads with the learner's
+    ThreadChoice (kept across updates), on at most `limit` threads."""
     import torch
 
     from minions.runtime.cpus import CpuShare, FittedThreads
