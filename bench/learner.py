@@ -23,6 +23,13 @@ printed before each:
             free CPUs alone deciding (the runtime before ThreadChoice), quiet and
             beside a process busy half of every 10 ms: medians of HALF_PAIRS
             interleaved processes' medians.
+  numpy     the numpy minibatch steps (minions.workload.mlp_update, the default
+            for MLP policies) against torch autograd's, 1 thread, on five
+            workloads: the default CartPole update, mujoco-fast's Hopper and the
+            mujoco preset's Hopper, HalfCheetah and Humanoid (2 x 256, 4 x 1024
+            steps); a process per update kind and repeat, interleaved.
+            The other measurements time torch's update (numpy_update off), whose
+            threads are what they are about.
   optimizer one optimizer step (clip the gradients' norm, then Adam) on the
             2 x 64 Hopper policy (bench/speed.py's minions-fast), 1 thread:
             torch.optim.Adam(fused=True) + clip_grad_norm_ over the parameters,
@@ -36,6 +43,7 @@ not depend on their values.
     .venv/bin/python bench/learner.py                 # all four, 3 repeats
     .venv/bin/python bench/learner.py minibatch --profile
     .venv/bin/python bench/learner.py optimizer --repeats 5
+    .venv/bin/python bench/learner.py numpy
 """
 
 from __future__ import annotations
@@ -165,12 +173,23 @@ def update_on_chosen_threads(update: Callable[[Callable[[], None]], object], lim
         return time.perf_counter() - started
 
 
+NUMPY_CASES = {  # name: (preset, env id, actors, observation size, action size)
+    "CartPole, default": ("default", "CartPole-v1", 4, 4, None),
+    "Hopper, mujoco-fast": ("mujoco-fast", "Hopper-v5", 2, 11, 3),
+    "Hopper, mujoco": ("mujoco", "Hopper-v5", 4, 11, 3),
+    "HalfCheetah, mujoco": ("mujoco", "HalfCheetah-v5", 4, 17, 6),
+    "Humanoid, mujoco": ("mujoco", "Humanoid-v5", 4, 348, 17),
+}
+
+
 def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
-           mid: str = "") -> None:
+           mid: str = "", update: str = "torch", case: str = "") -> None:
     """In the subprocess: time `repeats` updates, print one tagged JSON line."""
     if task == "optimizer":
         optimizer_worker(repeats)
         return
+    import dataclasses
+
     import torch
 
     from minions.config import load_config
@@ -187,10 +206,15 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
             "env_id": "Hopper-v5", "hidden_sizes": [64, 64], "normalize_obs": False,
             "scale_rewards": False}).workload
         batch = rollout(cfg.steps_per_env, 2, 11, 3)
+    elif task == "numpy":
+        preset, env_id, actors, obs_dim, act_dim = NUMPY_CASES[case]
+        cfg = load_config(None, {"preset": preset}, {"env_id": env_id}).workload
+        batch = rollout(cfg.steps_per_env, actors * cfg.num_envs, obs_dim, act_dim)
     else:
         cfg = load_config(None, {"preset": "mujoco"},
                           {"env_id": "Hopper-v5", "minibatch_size": minibatch}).workload
         batch = rollout(cfg.steps_per_env, 4, 11, 3)
+    cfg = dataclasses.replace(cfg, numpy_update=update == "numpy")
     model = ActorCritic(describe(cfg.env_id), cfg.hidden_sizes, cfg.normalize_obs)
     optimizer = make_optimizer(model, cfg)
     ppo_update(model, optimizer, batch, cfg, 0.0, 0)  # warm-up
@@ -229,8 +253,9 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
 
 def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: bool = False,
             passive: bool = False, profile: bool = False, mid: str = "",
-            half: bool = False) -> dict[str, Any]:
+            half: bool = False, update: str = "torch", case: str = "") -> dict[str, Any]:
     env = dict(os.environ)
+    env["OPENBLAS_NUM_THREADS"] = "1"  # as the local runtime runs numpy
     if passive:
         env["OMP_WAIT_POLICY"] = "PASSIVE"
     load = os.getloadavg()[0]
@@ -241,6 +266,7 @@ def measure(task: str, threads: int, repeats: int, minibatch: int = 0, spin: boo
         proc = subprocess.run(
             [sys.executable, __file__, "--worker", task, "--threads", str(threads),
              "--minibatch", str(minibatch), "--repeats", str(repeats),
+             "--update", update, "--case", case,
              *(["--profile"] if profile else []), *(["--mid", mid] if mid else [])],
             capture_output=True, text=True, env=env)
     finally:
@@ -259,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", nargs="?", default="all",
-                        choices=("threads", "minibatch", "small", "optimizer", "all"))
+                        choices=("threads", "minibatch", "small", "numpy", "optimizer",
+                                 "all"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -268,9 +295,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mid", default="", choices=("", "fixed", "fitted", "chosen",
                                                       "fit-only"),
                         help=argparse.SUPPRESS)
+    parser.add_argument("--update", default="torch", choices=("torch", "numpy"),
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--case", default="", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        worker(args.worker, args.threads, args.minibatch, args.repeats, args.profile, args.mid)
+        worker(args.worker, args.threads, args.minibatch, args.repeats, args.profile, args.mid,
+               args.update, args.case)
         return 0
     note = busy_note()
     if note:
@@ -325,6 +356,18 @@ def main(argv: list[str] | None = None) -> int:
                          f"{r['load1']:.2f}"])
         print(table("Hopper 2 x 64 update (minions-fast), median s",
                     ["threads", "machine", "s", "load1"], rows))
+    if args.task in ("numpy", "all"):
+        rows = []
+        for case in NUMPY_CASES:
+            seen: dict[str, list[dict[str, Any]]] = {"numpy": [], "torch": []}
+            for _ in range(args.repeats):
+                for update, results in seen.items():
+                    results.append(measure("numpy", 1, 1, update=update, case=case))
+            numpy_s, torch_s = (median([r["median_s"] for r in seen[u]]) for u in seen)
+            rows.append([case, f"{numpy_s:.3f}", f"{torch_s:.3f}", f"{torch_s / numpy_s:.2f}",
+                         f"{median([r['load1'] for r in seen['numpy']]):.2f}"])
+        print(table("one update, 1 thread, median s: numpy steps against torch autograd",
+                    ["workload", "numpy s", "torch s", "torch / numpy", "load1"], rows))
     if args.task in ("optimizer", "all"):
         r = measure("optimizer", 1, args.repeats)
         rows = [[name, f"{r[name] * 1e6:.1f}"] for name in ("torch", "flat")]

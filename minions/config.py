@@ -124,6 +124,10 @@ class WorkloadConfig:
                                          "starts new episodes")
     anneal_lr: bool = opt(False, "decay the learning rate linearly from learning_rate in round 1 "
                                  "toward 0 at run.max_rounds (CleanRL's anneal_lr)")
+    numpy_update: bool = opt(True, "take an MLP policy's minibatch steps in numpy with the "
+                                   "gradients written out (minions.workload.mlp_update: "
+                                   "about 4x faster for small nets); off, or for the CNN, "
+                                   "torch autograd takes them")
 
     def learning_rate_at(self, round_k: int, max_rounds: int) -> float:
         """The learning rate of round k's update (1-based) in a run of max_rounds."""

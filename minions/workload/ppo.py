@@ -13,6 +13,7 @@ from torch import nn
 from minions.config import WorkloadConfig
 from minions.workload.flat_adam import FlatAdam
 from minions.workload.gae import gae
+from minions.workload.mlp_update import MlpMinibatches
 from minions.workload.policy import ActorCritic
 
 
@@ -44,6 +45,69 @@ def make_optimizer(model: nn.Module, cfg: WorkloadConfig) -> torch.optim.Adam:
     # The state's holder: ppo_update steps it through FlatAdam (one fused kernel over
     # one buffer); fused here too for any caller that steps it directly
     return torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+
+
+class TorchMinibatches:
+    """ppo_update's minibatch steps through torch autograd: any policy, the CNN included.
+
+    Built inside the update's FlatAdam; `epoch` gives each epoch's shuffled
+    samples, `step` takes one minibatch step, `last` reports the last step.
+    minions.workload.mlp_update.MlpMinibatches takes the same steps in numpy.
+    """
+
+    def __init__(self, model: ActorCritic, flat: FlatAdam, obs: torch.Tensor,
+                 cfg: WorkloadConfig, kl_coef: float, old_log_std: torch.Tensor | None) -> None:
+        self._model, self._flat, self._obs, self._cfg = model, flat, obs, cfg
+        self._kl_coef, self._old_log_std = kl_coef, old_log_std
+        self._clipped = torch.zeros((), dtype=torch.int64)
+        self._summary: tuple[float, ...] = ()
+
+    @property
+    def clipped(self) -> int:
+        """Samples whose ratio was outside the clip range, over every step so far."""
+        return int(self._clipped)
+
+    def epoch(self, order: torch.Tensor, actions: torch.Tensor, logp: torch.Tensor,
+              advantages: torch.Tensor, returns: torch.Tensor,
+              old_params: torch.Tensor | None) -> None:
+        self._order, self._actions, self._logp = order, actions, logp
+        self._advantages, self._returns, self._old_params = advantages, returns, old_params
+
+    def step(self, mb: slice, report: bool = False) -> None:
+        """One gradient step on the epoch's samples `mb`; `report` keeps its loss terms."""
+        cfg, model = self._cfg, self._model
+        new_logp, entropy, new_values, params = model.evaluate(self._obs[self._order[mb]],
+                                                               self._actions[mb])
+        log_ratio = new_logp - self._logp[mb]
+        ratio = log_ratio.exp()
+        mb_advantages = self._advantages[mb]
+
+        # clipped surrogate objective
+        pg_loss1 = -mb_advantages * ratio
+        pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
+        pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+        v_loss = 0.5 * (new_values - self._returns[mb]).square().mean()
+        entropy_loss = entropy.mean()
+        loss = pg_loss - cfg.ent_coef * entropy_loss + cfg.vf_coef * v_loss
+        if self._old_params is not None:
+            # KL(pi_old || pi_new), the penalty RLlib adds
+            kl_penalty = model.kl(self._old_params[mb], params, p_log_std=self._old_log_std)
+            loss = loss + self._kl_coef * kl_penalty.mean()
+
+        self._flat.zero_grad()
+        loss.backward()
+        with torch.no_grad():
+            self._clipped += ((ratio - 1.0).abs() > cfg.clip_coef).sum()
+            if report:  # approx KL as CleanRL reports it
+                approx_kl = ((ratio - 1) - log_ratio).mean()
+                self._summary = tuple(float(t) for t in (loss, pg_loss, v_loss, entropy_loss,
+                                                         approx_kl))
+        self._flat.clip_grad_norm_(cfg.max_grad_norm)
+        self._flat.step()
+
+    def last(self) -> tuple[float, ...]:
+        """(loss, policy loss, value loss, entropy, approx KL) of the last step reported."""
+        return self._summary
 
 
 def ppo_update(
@@ -88,8 +152,12 @@ def ppo_update(
     minibatch = min(cfg.minibatch_size, batch_size)
     minibatches = batch_size // minibatch  # a remainder short of a minibatch is left out
     used = minibatches * minibatch
-    clipped = torch.zeros((), dtype=torch.int64)
     with FlatAdam(model, optimizer) as flat:
+        steps: TorchMinibatches | MlpMinibatches
+        if cfg.numpy_update and not model.image:
+            steps = MlpMinibatches(model, flat, b_obs, cfg, kl_coef, old_log_std)
+        else:
+            steps = TorchMinibatches(model, flat, b_obs, cfg, kl_coef, old_log_std)
         for epoch in range(cfg.epochs):
             if epoch and between_epochs is not None:
                 between_epochs()
@@ -97,43 +165,17 @@ def ppo_update(
             # small net is its ops' count, not their size (observations, which can be
             # most of the batch's memory, are still gathered a minibatch at a time)
             order = torch.randperm(batch_size, generator=generator)[:used]
-            e_actions, e_logp, e_returns = b_actions[order], b_logp[order], b_returns[order]
             e_advantages = b_advantages[order].view(minibatches, minibatch)
             if cfg.normalize_advantages and minibatch > 1:  # per minibatch, as CleanRL
                 e_advantages = ((e_advantages - e_advantages.mean(1, keepdim=True))
                                 / (e_advantages.std(1, keepdim=True) + 1e-8))
-            e_advantages = e_advantages.reshape(-1)
-            e_old_params = b_old_params[order] if kl_coef > 0 else None
+            steps.epoch(order, b_actions[order], b_logp[order], e_advantages.reshape(-1),
+                        b_returns[order], b_old_params[order] if kl_coef > 0 else None)
             for lo in range(0, used, minibatch):
-                mb = slice(lo, lo + minibatch)
-                new_logp, entropy, new_values, params = model.evaluate(b_obs[order[mb]],
-                                                                       e_actions[mb])
-                log_ratio = new_logp - e_logp[mb]
-                ratio = log_ratio.exp()
-                mb_advantages = e_advantages[mb]
-
-                # clipped surrogate objective
-                pg_loss1 = -mb_advantages * ratio
-                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - cfg.clip_coef,
-                                                        1 + cfg.clip_coef)
-                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
-                v_loss = 0.5 * (new_values - e_returns[mb]).square().mean()
-                entropy_loss = entropy.mean()
-                loss = pg_loss - cfg.ent_coef * entropy_loss + cfg.vf_coef * v_loss
-                if e_old_params is not None:
-                    # KL(pi_old || pi_new), the penalty RLlib adds
-                    kl_penalty = model.kl(e_old_params[mb], params, p_log_std=old_log_std)
-                    loss = loss + kl_coef * kl_penalty.mean()
-
-                flat.zero_grad()
-                loss.backward()
-                with torch.no_grad():
-                    clipped += ((ratio - 1.0).abs() > cfg.clip_coef).sum()
-                flat.clip_grad_norm_(cfg.max_grad_norm)
-                flat.step()
-    with torch.no_grad():  # of the last minibatch, as CleanRL reports it
-        approx_kl = ((ratio - 1) - log_ratio).mean()
-    clip_fraction = float(clipped) / (cfg.epochs * used)
+                steps.step(slice(lo, lo + minibatch),
+                           report=epoch == cfg.epochs - 1 and lo + minibatch == used)
+    loss, pg_loss, v_loss, entropy, approx_kl = steps.last()
+    clip_fraction = steps.clipped / (cfg.epochs * used)
 
     with torch.no_grad():
         new_params = model.dist_params(b_obs)
@@ -144,8 +186,8 @@ def ppo_update(
         residual = float(np.var(returns_np.reshape(-1) - values_now))
         explained = float("nan") if var_returns == 0 else 1.0 - residual / var_returns
     return UpdateStats(
-        loss=float(loss.item()), policy_loss=float(pg_loss.item()), value_loss=float(v_loss.item()),
-        entropy=float(entropy_loss.item()), approx_kl=float(approx_kl.item()), kl=kl,
+        loss=loss, policy_loss=pg_loss, value_loss=v_loss, entropy=entropy,
+        approx_kl=approx_kl, kl=kl,
         clip_fraction=clip_fraction,
         explained_variance=explained, kl_coef=adapt_kl_coef(kl_coef, kl, cfg.kl_target),
         learn_seconds=time.perf_counter() - start, samples=batch_size,
