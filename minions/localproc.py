@@ -58,10 +58,13 @@ class Spawned:
 
 def runtime_environment(environment: Mapping[str, str], host: str, instance_id: str,
                         port_fd: int) -> dict[str, str]:
-    """A runtime's whole environment block: ours without any MINIONS_ variable, then
-    `environment` (the core's LaunchSpec.environment), then the platform's settings
-    (secrets on stdin, the port on `port_fd`)."""
+    """A runtime's whole environment block: ours without any MINIONS_ variable and with
+    one-thread OpenBLAS unless ours sets it (as the fork server's: the runtimes share
+    the machine's cores, and a BLAS pool spins on a shared one), then `environment`
+    (the core's LaunchSpec.environment), then the platform's settings (secrets on
+    stdin, the port on `port_fd`)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MINIONS_")}
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
     env.update(environment)
     env.update(platform_environment(host, 0, instance_id, port_fd=port_fd, secrets_fd=0))
     return env

@@ -181,6 +181,10 @@ def test_plan_text_says_what_it_rests_on() -> None:
                    "published", "prices", "how well the traces predict real runs",
                    "not validated against real cloud runs"):
         assert phrase in out, phrase
+    # the shipped traces were recorded with torch's update, slower than the numpy default
+    assert "numpy_update: True (the traces': False; their learner" in out
+    code, out = plan("--env", "CartPole-v1", "--backend", "local", "--no-numpy-update")
+    assert code == 0 and "warning" not in out, out
 
 
 def test_plan_says_when_its_target_is_beyond_what_the_traces_recorded() -> None:

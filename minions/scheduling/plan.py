@@ -34,6 +34,11 @@ from minions.scheduling.traces import SHIPPED, Trace, load_traces
 
 IGNORED_WORKLOAD_KEYS = {"env_id", "anneal_lr"}
 """Workload keys that do not change a round's cost (the rest are compared with the traces')."""
+RECORDED_BEFORE = {"numpy_update": (False, "their learner took its steps through torch "
+                                            "autograd, 1.5-3x slower: the learner's time "
+                                            "forecast is an upper bound")}
+"""Keys newer than some traces: the value those traces were recorded under, and what the
+difference means (docs/design.md, "Small networks", for numpy_update)."""
 
 
 @dataclass(frozen=True)
@@ -168,13 +173,14 @@ def workload_differences(workload: dict[str, Any], traces: list[Trace]) -> list[
     theirs = traces[0].workload
     out = []
     for key, value in sorted(workload.items()):
-        if key in IGNORED_WORKLOAD_KEYS or key not in theirs:
+        if key in IGNORED_WORKLOAD_KEYS or (key not in theirs and key not in RECORDED_BEFORE):
             continue
-        recorded = theirs[key]
+        recorded, meaning = (theirs[key], "") if key in theirs else RECORDED_BEFORE[key]
         if isinstance(value, tuple):
             value = list(value)
         if recorded != value:
-            out.append(f"{key}: {value} (the traces': {recorded})")
+            out.append(f"{key}: {value} (the traces': {recorded}"
+                       + (f"; {meaning})" if meaning else ")"))
     return out
 
 
