@@ -126,8 +126,8 @@ class WorkloadConfig:
                                  "toward 0 at run.max_rounds (CleanRL's anneal_lr)")
     numpy_update: bool = opt(True, "take an MLP policy's minibatch steps in numpy with the "
                                    "gradients written out (minions.workload.mlp_update: "
-                                   "about 4x faster for small nets); off, or for the CNN, "
-                                   "torch autograd takes them")
+                                   "3x faster on Hopper's 2 x 64 nets); off, or for the "
+                                   "CNN, torch autograd takes them")
 
     def learning_rate_at(self, round_k: int, max_rounds: int) -> float:
         """The learning rate of round k's update (1-based) in a run of max_rounds."""
@@ -151,7 +151,8 @@ class WorkloadConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The WorkloadConfig defaults: tuned to solve CartPole-v1 in the fewest rounds with
-    # 4 actors (5-6 rounds, 41k-49k env steps over 10 seeds; see docs/design.md).
+    # 4 actors (5-6 rounds, 41k-49k env steps over 10 seeds with torch's update; see
+    # docs/design.md; with the numpy update 5-6 rounds on seeds 1-9 and 8 on seed 0).
     "default": {},
     # Table 1 of the paper, workload column (RLlib's PPO defaults).
     "paper": {
@@ -185,7 +186,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # as SB3 weighs it: with CleanRL's 0.5 * 0.5 * MSE Hopper took 131k / 131k / 188k env
     # steps to 1,000, with this 74k / 123k / 131k). With 2 actors (one per core here) a
     # round is SB3's 2,048 steps: Hopper-v5 reached a deterministic 1,000 in a median
-    # 72.3 s against SB3's 138.2 s over seeds 0-5 (bench/README.md). At 1M steps one seed
+    # 31.0 s against SB3's 84.9 s over seeds 0-5 with the numpy learner (72.3 s against
+    # 138.2 s on a slower VM with torch's; bench/README.md). At 1M steps one seed
     # ended at 3,602, level with `mujoco` (2 x 256, normalised: 3,512), swinging between
     # 1,450 and 3,074 on the way.
     "mujoco-fast": {

@@ -3,7 +3,8 @@
 Why not torch autograd here: a minibatch step of a small MLP costs torch its
 dispatch and autograd bookkeeping (about 100 ops of a few microseconds each),
 not its arithmetic. Hopper's two 2 x 64 tanh nets took 0.82 ms a step through
-torch and about 0.2 ms this way; `bench/learner.py small` times both. The
+torch and 0.31 ms this way, whole-update preparation included (an update of
+320 steps); `bench/learner.py numpy` times both. The
 update is the same as `minions.workload.ppo.TorchMinibatches`': the same
 loss term by term, so the same gradients to float32 rounding
 (tests/test_mlp_update.py checks them against torch autograd), then torch's
