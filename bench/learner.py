@@ -1,6 +1,6 @@
 """Where a learner's update time goes: torch threads on a shared machine, and minibatch size.
 
-Four measurements, each in its own subprocess (torch's thread pool is set
+Five measurements, each in its own subprocess (torch's thread pool is set
 once per process), one after the other, with the 1-minute load average
 printed before each:
 
@@ -40,7 +40,7 @@ Medians over --repeats updates or blocks (after a warm-up one). Random
 observations and rewards of the right shapes: the time of an update does
 not depend on their values.
 
-    .venv/bin/python bench/learner.py                 # all four, 3 repeats
+    .venv/bin/python bench/learner.py                 # all five, 3 repeats
     .venv/bin/python bench/learner.py minibatch --profile
     .venv/bin/python bench/learner.py optimizer --repeats 5
     .venv/bin/python bench/learner.py numpy
