@@ -187,9 +187,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # steps to 1,000, with this 74k / 123k / 131k). With 2 actors (one per core here) a
     # round is SB3's 2,048 steps: Hopper-v5 reached a deterministic 1,000 in a median
     # 31.0 s against SB3's 84.9 s over seeds 0-5 with the numpy learner (72.3 s against
-    # 138.2 s on a slower VM with torch's; bench/README.md). At 1M steps one seed
-    # ended at 3,602, level with `mujoco` (2 x 256, normalised: 3,512), swinging between
-    # 1,450 and 3,074 on the way.
+    # 138.2 s on a slower VM with torch's; bench/README.md). At 1M steps seeds 0-2 ended
+    # at 3,602 / 3,418 / 2,344 (SB3's defaults 2,258 / 2,836 / 2,825), swinging by
+    # hundreds between evaluations on the way.
     "mujoco-fast": {
         "num_envs": 1, "steps_per_env": 1024, "hidden_sizes": [64, 64],
         "normalize_obs": False, "scale_rewards": False, "log_std_init": 0.0,
