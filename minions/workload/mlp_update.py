@@ -38,6 +38,7 @@ from torch import nn
 from minions.config import WorkloadConfig
 from minions.workload.flat_adam import FlatAdam
 from minions.workload.policy import LOG_2PI, ActorCritic
+from minions.workload.rollout import log_softmax
 
 _Layer = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """(weight, bias, weight's gradient, bias's gradient): views of FlatAdam's buffers."""
@@ -99,7 +100,8 @@ class MlpMinibatches:
             assert model.log_std.grad is not None and old_log_std is not None
             self._log_std = model.log_std.detach().numpy()
             self._grad_log_std = model.log_std.grad.numpy()
-            self._old_var = np.exp(2 * old_log_std.numpy())
+            self._old_log_std = old_log_std.numpy()
+            self._old_var = np.exp(2 * self._old_log_std)
             written += self._log_std.size
         if written != flat.grad.numel():
             raise TypeError("MlpMinibatches writes the gradients of the actor, the critic "
@@ -126,8 +128,7 @@ class MlpMinibatches:
         actions, advantages = self._actions[mb], self._advantages[mb]
 
         if self._discrete:
-            shifted = params - params.max(axis=1, keepdims=True)
-            log_probs = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+            log_probs = log_softmax(params)
             probs = np.exp(log_probs)
             picked = actions.astype(np.int64)
             logp = np.take_along_axis(log_probs, picked[:, None], axis=1)[:, 0]
@@ -155,8 +156,7 @@ class MlpMinibatches:
             if cfg.ent_coef:
                 d_params += (cfg.ent_coef / n) * probs * (log_probs + entropy[:, None])
             if old is not None:
-                shifted_old = old - old.max(axis=1, keepdims=True)
-                log_old = shifted_old - np.log(np.exp(shifted_old).sum(axis=1, keepdims=True))
+                log_old = log_softmax(old)
                 p_old = np.exp(log_old)
                 kl = (p_old * (log_old - log_probs)).sum(axis=1)
                 d_params += kl_weight * (probs * p_old.sum(axis=1, keepdims=True) - p_old)
@@ -166,7 +166,7 @@ class MlpMinibatches:
             if old is not None:
                 var = std * std
                 sq = (old - params) ** 2
-                kl = (self._log_std - 0.5 * np.log(self._old_var)
+                kl = (self._log_std - self._old_log_std
                       + (self._old_var + sq) / (2 * var) - 0.5).sum(axis=1)
                 d_params += kl_weight * (params - old) / var
                 d_log_std += kl_weight * (1.0 - (self._old_var + sq) / var).sum(axis=0)

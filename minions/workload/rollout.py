@@ -133,7 +133,7 @@ def sample(
             running_length[done] = 0
 
     if discrete:
-        logp = _log_softmax(params_buf)
+        logp = log_softmax(params_buf)
         logp_buf = np.take_along_axis(logp, act_buf[..., None], -1)[..., 0]
     else:
         # log N(a; mu, std) with a = mu + std * noise
@@ -150,7 +150,8 @@ def sample(
     return Rollout(arrays, returns, lengths, time.perf_counter() - started, env_state)
 
 
-def _log_softmax(logits: np.ndarray) -> np.ndarray:
+def log_softmax(logits: np.ndarray) -> np.ndarray:
+    """log softmax over the last axis, shifted by the max so exp cannot overflow."""
     shifted = logits - logits.max(-1, keepdims=True)
     return shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
 
