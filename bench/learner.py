@@ -99,7 +99,8 @@ def optimizer_worker(repeats: int) -> None:
     cfg = WorkloadConfig(env_id="Hopper-v5", hidden_sizes=(64, 64))
     models = [ActorCritic(describe(cfg.env_id), cfg.hidden_sizes) for _ in range(2)]
     plain_model, flat_model = models
-    plain = make_optimizer(plain_model, cfg)
+    plain = torch.optim.Adam(plain_model.parameters(), lr=cfg.learning_rate, eps=1e-5,
+                             fused=True)
     flat = FlatAdam(flat_model, make_optimizer(flat_model, cfg))
     for p in plain_model.parameters():
         p.grad = torch.randn_like(p) * 1e-3

@@ -1,6 +1,10 @@
-"""FlatAdam makes torch's Adam + clip_grad_norm_ update, on one flat buffer."""
+"""FlatAdam over an AdamState makes torch's Adam + clip_grad_norm_ update, on one flat
+buffer, and a runtime's learner never imports torch._dynamo."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -8,9 +12,14 @@ import torch
 from torch import nn
 
 from minions.config import WorkloadConfig
-from minions.workload.flat_adam import FlatAdam
+from minions.workload.flat_adam import AdamLike, FlatAdam
 from minions.workload.ppo import make_optimizer
 from minions.workload.state import load_optimizer, optimizer_to_arrays
+
+
+def torch_adam(net: nn.Module, cfg: WorkloadConfig) -> torch.optim.Adam:
+    """torch's own Adam with make_optimizer's settings: the reference."""
+    return torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
 
 
 def _net(seed: int) -> nn.Module:
@@ -40,7 +49,7 @@ def _torch_steps(net: nn.Module, opt: torch.optim.Optimizer, xs: list[torch.Tens
     return norms
 
 
-def _flat_steps(net: nn.Module, opt: torch.optim.Adam, xs: list[torch.Tensor]) -> list[float]:
+def _flat_steps(net: nn.Module, opt: AdamLike, xs: list[torch.Tensor]) -> list[float]:
     norms = []
     with FlatAdam(net, opt) as flat:
         for x in xs:
@@ -60,7 +69,7 @@ def test_updates_match_torch_adam_with_clipping_and_the_state_round_trips() -> N
     cfg = WorkloadConfig(learning_rate=1e-2)
     xs = [torch.randn(16, 5, generator=torch.Generator().manual_seed(i)) for i in range(12)]
     reference, flat_net = _net(0), _net(0)
-    ref_opt, flat_opt = make_optimizer(reference, cfg), make_optimizer(flat_net, cfg)
+    ref_opt, flat_opt = torch_adam(reference, cfg), make_optimizer(flat_net, cfg)
 
     # a fresh Adam, then one that goes on from the moments the first update wrote back
     for part in (xs[:6], xs[6:]):
@@ -88,7 +97,7 @@ def test_parameters_of_different_step_counts_keep_their_own_bias_correction() ->
     cfg = WorkloadConfig(learning_rate=1e-2)
     xs = [torch.randn(16, 5, generator=torch.Generator().manual_seed(i)) for i in range(3)]
     reference = _net(0)
-    ref_opt = make_optimizer(reference, cfg)
+    ref_opt = torch_adam(reference, cfg)
     _torch_steps(reference, ref_opt, xs[:2])
     state = optimizer_to_arrays(reference, ref_opt)
     state["log_std/step"] = np.float32(7.0)
@@ -109,3 +118,46 @@ def test_refuses_what_it_would_not_compute_alike() -> None:
     net = _net(0)
     with pytest.raises(ValueError, match="weight decay"):
         FlatAdam(net, torch.optim.Adam(net.parameters(), weight_decay=0.1))
+
+
+NO_DYNAMO = """
+import sys
+import numpy as np
+from minions.config import WorkloadConfig
+from minions.runtime.functions import warm_up
+from minions.workload.envs import describe
+from minions.workload.policy import ActorCritic
+from minions.workload.ppo import make_optimizer, ppo_update
+from minions.workload.state import load_optimizer, optimizer_to_arrays
+
+warm_up("learner")
+rng = np.random.default_rng(0)
+T, N = 8, 2
+batch = {"obs": rng.normal(size=(T, N, 4)).astype(np.float32),
+         "actions": rng.integers(0, 2, size=(T, N)).astype(np.int64),
+         "logp": np.full((T, N), -0.69, np.float32),
+         "values": np.zeros((T, N), np.float32), "rewards": np.ones((T, N), np.float32),
+         "bootstrap": np.zeros((T, N), np.float32), "dones": np.zeros((T, N), np.float32),
+         "last_values": np.zeros(N, np.float32)}
+for numpy_update in (True, False):
+    cfg = WorkloadConfig(hidden_sizes=(8,), minibatch_size=8, epochs=2,
+                         numpy_update=numpy_update)
+    model = ActorCritic(describe("CartPole-v1"), cfg.hidden_sizes)
+    optimizer = make_optimizer(model, cfg)
+    for _ in range(2):  # the second update starts from the moments the first wrote back
+        ppo_update(model, optimizer, batch, cfg, kl_coef=0.1, seed=0)
+        state = optimizer_to_arrays(model, optimizer)
+        optimizer = make_optimizer(model, cfg)
+        load_optimizer(model, optimizer, state)
+    assert float(state["actor.0.weight/step"]) == 8.0, state["actor.0.weight/step"]
+print("dynamo" if "torch._dynamo" in sys.modules else "none")
+"""
+
+
+def test_a_learner_never_imports_torch_dynamo() -> None:
+    """Building a torch.optim.Adam would import it: 1.4-1.6 s of every learner's cold
+    start and of the fork server's template (minions.workload.flat_adam)."""
+    done = subprocess.run([sys.executable, "-c", NO_DYNAMO], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split()[-1] == "none"

@@ -205,7 +205,7 @@ def test_state_round_trip_reproduces_the_next_update(space: SpaceInfo) -> None:
     actions = torch.from_numpy(sampled(make(space), space, obs, seed=7).arrays["actions"][0])
 
     source = make(space, seed=0)
-    source_opt = make_optimizer(source, cfg)
+    source_opt = torch.optim.Adam(source.parameters(), lr=cfg.learning_rate)
     for _ in range(3):  # give Adam non-trivial moments and a step count
         _update(source, source_opt, obs, actions)
     weights = weights_to_arrays(source)
@@ -214,7 +214,7 @@ def test_state_round_trip_reproduces_the_next_update(space: SpaceInfo) -> None:
     assert float(moments["actor.0.weight/step"]) == 3.0
 
     target = make(space, seed=99)  # different weights before loading
-    target_opt = make_optimizer(target, cfg)
+    target_opt = torch.optim.Adam(target.parameters(), lr=cfg.learning_rate)
     load_weights(target, weights)
     load_optimizer(target, target_opt, moments)
     for (name, a), b in zip(source.state_dict().items(), target.state_dict().values(),
@@ -223,7 +223,7 @@ def test_state_round_trip_reproduces_the_next_update(space: SpaceInfo) -> None:
 
     # a fresh optimizer (no moments) takes a different step from the same weights
     fresh = make(space, seed=99)
-    fresh_opt = make_optimizer(fresh, cfg)
+    fresh_opt = torch.optim.Adam(fresh.parameters(), lr=cfg.learning_rate)
     load_weights(fresh, weights)
 
     _update(source, source_opt, obs, actions)

@@ -44,9 +44,10 @@ from collections.abc import Mapping
 
 from minions.localproc import start_time
 
-PRELOAD = ("numpy", "torch", "torch._dynamo", "gymnasium", "grpc", "grpc_health.v1.health",
+PRELOAD = ("numpy", "torch", "gymnasium", "grpc", "grpc_health.v1.health",
            "minions.runtime.server", "minions.runtime.__main__", "minions.workload.envs")
-"""Imported once, in the template (torch._dynamo: what a learner's first Adam imports)."""
+"""Imported once, in the template. Not torch._dynamo (1.4-1.6 s): nothing a runtime
+runs imports it (minions.workload.flat_adam), and a test holds it to that."""
 OPTIONAL = ("mujoco", "ale_py")
 """Imported when installed."""
 MAX_REQUEST_BYTES = 1 << 20

@@ -19,6 +19,7 @@ from typing import Any, Generic, TypeVar
 import gymnasium as gym
 import numpy as np
 import torch
+from torch import nn
 
 from minions.config import WorkloadConfig
 from minions.errors import WireError
@@ -42,6 +43,7 @@ from minions.workload.envs import (
     make_vector_env,
     space_info,
 )
+from minions.workload.flat_adam import AdamState, FlatAdam
 from minions.workload.policy import ActorCritic, check_policy_size
 from minions.workload.ppo import make_optimizer, ppo_update
 from minions.workload.rollout import ROLLOUT_KEYS, sample
@@ -310,12 +312,17 @@ class LearnerFunction:
 def warm_up(role: str) -> None:
     """Pay one-time lazy initialisation during the cold start, not in the first call.
 
-    The first torch.optim.Adam built in a process imports torch._dynamo
-    (about 1.2 s on a 2-core machine): a learner does that before it
-    reports ready, where a pre-warmed start hides it.
+    A learner takes one backward pass and one flat Adam step on a one-value model
+    (autograd's engine and the fused kernel start on their first use, a few ms).
+    It never builds a `torch.optim.Adam`, whose first construction imports
+    torch._dynamo (1.4-1.6 s here; minions.workload.flat_adam says why none is needed).
     """
     if role in ("learner", "any"):
-        torch.optim.Adam([torch.zeros(1, requires_grad=True)], fused=True)
+        model = nn.Linear(1, 1, bias=False)
+        with FlatAdam(model, AdamState(model.parameters(), lr=0.0)) as flat:
+            model(torch.zeros(1, 1)).sum().backward()
+            flat.clip_grad_norm_(1.0)
+            flat.step()
 
 
 def set_threads(threads: int) -> None:

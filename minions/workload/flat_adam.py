@@ -12,16 +12,45 @@ one buffer each for the length of an update: the parameters and their
 clip is one norm, and a step is one call of the functional
 `torch.optim.adam.adam` (fused). The arithmetic is torch's own, so an
 update is the one `Adam` + `clip_grad_norm_` would make, to float
-rounding. The per-parameter `torch.optim.Adam` stays the state's holder
-(what travels and is checkpointed, minions.workload.state): `FlatAdam`
-reads its moments at the start and writes them back in `close`.
+rounding. Between updates the moments are kept per parameter (what travels
+and is checkpointed, minions.workload.state): `FlatAdam` reads them at the
+start and writes them back in `close`.
+
+Their holder is `AdamState`, not `torch.optim.Adam`: the first
+`torch.optim.Adam` a process builds imports `torch._dynamo`, 1.4 to 1.6 s of
+CPU on a 2-core machine (measured 2026-12-21; torch's own import is about
+1.5 s), which every learner's cold start and the local fork server's
+template paid for an object whose `step` is never called. The functional
+`adam` imports nothing more. `FlatAdam` takes either holder.
 """
 
 from __future__ import annotations
 
+from collections import defaultdict
+from collections.abc import Iterable
+from typing import Any
+
 import torch
 from torch import nn
 from torch.optim.adam import adam
+
+
+class AdamState:
+    """Adam's settings and per-parameter moments, shaped as `torch.optim.Adam` keeps
+    them (`param_groups`, and `state[param]` with `step`, `exp_avg`, `exp_avg_sq`),
+    without its `step`: updates step through `FlatAdam`."""
+
+    def __init__(self, params: Iterable[nn.Parameter], lr: float, eps: float = 1e-5,
+                 betas: tuple[float, float] = (0.9, 0.999)) -> None:
+        self.param_groups: list[dict[str, Any]] = [{
+            "params": list(params), "lr": lr, "betas": betas, "eps": eps,
+            "weight_decay": 0.0, "amsgrad": False, "maximize": False}]
+        # a defaultdict, as torch's: loading writes state[param][moment] into it
+        self.state: defaultdict[torch.Tensor, dict[str, torch.Tensor]] = defaultdict(dict)
+
+
+AdamLike = AdamState | torch.optim.Adam
+"""What holds an update's Adam state: ours, or torch's own (tests step it as a reference)."""
 
 
 class FlatAdam:
@@ -31,7 +60,7 @@ class FlatAdam:
     the model's parameters live in the flat buffer.
     """
 
-    def __init__(self, model: nn.Module, optimizer: torch.optim.Adam) -> None:
+    def __init__(self, model: nn.Module, optimizer: AdamLike) -> None:
         if len(optimizer.param_groups) != 1:
             raise ValueError("FlatAdam takes an Adam of one parameter group")
         group = optimizer.param_groups[0]

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from minions.config import WorkloadConfig
-from minions.workload.flat_adam import FlatAdam
+from minions.workload.flat_adam import AdamLike, AdamState, FlatAdam
 from minions.workload.gae import gae
 from minions.workload.mlp_update import MlpMinibatches
 from minions.workload.policy import ActorCritic
@@ -41,10 +41,10 @@ class UpdateStats:
     samples: int
 
 
-def make_optimizer(model: nn.Module, cfg: WorkloadConfig) -> torch.optim.Adam:
-    # The state's holder: ppo_update steps it through FlatAdam (one fused kernel over
-    # one buffer); fused here too for any caller that steps it directly
-    return torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+def make_optimizer(model: nn.Module, cfg: WorkloadConfig) -> AdamState:
+    """The state's holder: ppo_update steps it through FlatAdam (one fused kernel over
+    one buffer)."""
+    return AdamState(model.parameters(), lr=cfg.learning_rate, eps=1e-5)
 
 
 class TorchMinibatches:
@@ -112,7 +112,7 @@ class TorchMinibatches:
 
 def ppo_update(
     model: ActorCritic,
-    optimizer: torch.optim.Adam,
+    optimizer: AdamLike,
     rollout: dict[str, np.ndarray],
     cfg: WorkloadConfig,
     kl_coef: float,

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from minions.errors import WireError
+from minions.workload.flat_adam import AdamLike
 
 _MOMENTS = ("exp_avg", "exp_avg_sq", "step")
 _STATE_DTYPE = np.dtype(np.float32)
@@ -57,7 +58,7 @@ def load_weights(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
 
 
 def optimizer_to_arrays(
-    model: nn.Module, optimizer: torch.optim.Optimizer
+    model: nn.Module, optimizer: AdamLike
 ) -> dict[str, np.ndarray]:
     """Adam's per-parameter moments and step counts, keyed by parameter name."""
     out: dict[str, np.ndarray] = {}
@@ -104,7 +105,7 @@ def check_optimizer(model: nn.Module, arrays: dict[str, np.ndarray]) -> None:
 
 
 def load_optimizer(
-    model: nn.Module, optimizer: torch.optim.Optimizer, arrays: dict[str, np.ndarray]
+    model: nn.Module, optimizer: AdamLike, arrays: dict[str, np.ndarray]
 ) -> None:
     check_optimizer(model, arrays)
     params = dict(model.named_parameters())
