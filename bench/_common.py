@@ -165,3 +165,15 @@ def busy_note() -> str:
         return (f"note: 1-minute load average {load1:.2f} on {cpus} CPUs at the start: "
                 "the machine is busy, numbers are not representative")
     return ""
+
+
+def wait_for_quiet(below: float, limit_s: float) -> float:
+    """Wait (up to `limit_s`) until the 1-minute load average is under `below`; return
+    the load it ended at. A run's own load decays with a one-minute time constant, so
+    back-to-back runs otherwise start each other's clocks on a busy machine."""
+    deadline = time.monotonic() + limit_s
+    load = os.getloadavg()[0]
+    while load >= below and time.monotonic() < deadline:
+        time.sleep(2.0)
+        load = os.getloadavg()[0]
+    return load

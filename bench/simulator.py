@@ -5,6 +5,8 @@
             one after the other, into --traces (one run folder each), with the
             1-minute load average at the start and end of each (load.json beside
             them). Run it on a quiet machine: the check is only as good as its runs.
+            --quiet-below 1 waits before each run until the load is under 1 (a run
+            of 8 actors on 2 cores leaves it near 3, a minute to decay).
   validate  fits the simulator on some of the recorded runs and predicts the others,
             each replaying its own actor counts, 100 simulated runs per prediction:
               by seed: fit on --fit-seeds (every N), predict the other seeds;
@@ -14,7 +16,7 @@
             cost (the run's ledger), the predicted median, and the error; the goal
             is within +-25% everywhere. --readme writes the table into bench/README.md.
 
-    .venv/bin/python bench/simulator.py record --traces runs/traces/cartpole-quiet
+    .venv/bin/python bench/simulator.py record --traces runs/traces/cartpole-quiet --quiet-below 1
     .venv/bin/python bench/simulator.py validate --traces runs/traces/cartpole-quiet \\
         --out runs/bench/simulator.json --readme
     .venv/bin/python bench/simulator.py record --quick --traces /tmp/t   # smoke test
@@ -31,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _common import fmt, machine, median, minions_command, table, write_json
+from _common import fmt, machine, median, minions_command, table, wait_for_quiet, write_json
 from speed import update_readme
 
 from minions.scheduling.forecast import check_run, seed_spread
@@ -59,6 +61,8 @@ def record(args: argparse.Namespace) -> int:
                    "--runs-root", str(folder), "--run-name", name, *args.deploy_arg]
             if args.target is not None:
                 cmd += ["--target", str(args.target)]
+            if args.quiet_below is not None:
+                wait_for_quiet(args.quiet_below, args.quiet_wait_s)
             start = os.getloadavg()[0]
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -211,6 +215,10 @@ def main(argv: list[str] | None = None) -> int:
     rec.add_argument("--seeds", default="0,1,2,3,4", help="seeds, comma-separated")
     rec.add_argument("--target", type=float, default=475.0)
     rec.add_argument("--max-rounds", type=int, default=60)
+    rec.add_argument("--quiet-below", type=float, default=None, metavar="LOAD",
+                     help="before each run, wait until the 1-minute load average is under LOAD")
+    rec.add_argument("--quiet-wait-s", type=float, default=180.0,
+                     help="the longest --quiet-below waits before a run (it starts anyway)")
     rec.add_argument("--name", default="cartpole")
     rec.add_argument("--deploy-arg", action="append", default=[],
                      help="extra argument for `minions deploy` (repeatable)")

@@ -93,7 +93,7 @@ class WorkloadConfig:
     num_envs: int = opt(4, "environments each actor steps in one batch", positive)
     steps_per_env: int = opt(512, "steps each actor takes per environment per round", positive)
     hidden_sizes: tuple[int, ...] = opt(
-        (256, 256), "hidden layer widths of the policy and of the critic (tanh MLPs)",
+        (64, 64), "hidden layer widths of the policy and of the critic (tanh MLPs)",
         _check_hidden_sizes,
     )
     learning_rate: float = opt(3e-3, "Adam learning rate of the policy and critic", positive, "lr")
@@ -151,11 +151,13 @@ class WorkloadConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The WorkloadConfig defaults: tuned to solve CartPole-v1 in the fewest rounds with
-    # 4 actors (5-6 rounds, 41k-49k env steps over 10 seeds with torch's update; see
-    # docs/design.md; with the numpy update 5-6 rounds on seeds 1-9 and 8 on seed 0).
+    # 4 actors, then their 2 x 256 nets cut to 2 x 64 for wall time (2026-12-21: 5, 5, 6,
+    # 5, 6, 5, 7, 6, 6, 7 rounds over seeds 0-9 in 4.4-5.5 s, the 2 x 256 nets 5-8 rounds in
+    # 7-12 s, their learner 0.55-0.72 s a round against 0.14 s; see docs/design.md).
     "default": {},
     # Table 1 of the paper, workload column (RLlib's PPO defaults).
     "paper": {
+        "hidden_sizes": [256, 256],  # the paper's networks
         "learning_rate": 5e-5,
         "gamma": 0.99,
         "minibatch_size": 256,
@@ -175,7 +177,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # restart every round, so each steps 1024 (a whole 1000-step episode fits); 4 actors
     # make rounds of 4096 env steps.
     "mujoco": {
-        "num_envs": 1, "steps_per_env": 1024,
+        "num_envs": 1, "steps_per_env": 1024, "hidden_sizes": [256, 256],
         "normalize_obs": True, "scale_rewards": True, "log_std_init": 0.0,
         "learning_rate": 3e-4, "gamma": 0.99, "gae_lambda": 0.95, "clip_coef": 0.2,
         "epochs": 10, "minibatch_size": 64, "ent_coef": 0.0, "vf_coef": 0.5,

@@ -181,9 +181,14 @@ def test_plan_text_says_what_it_rests_on() -> None:
                    "published", "prices", "how well the traces predict real runs",
                    "not validated against real cloud runs"):
         assert phrase in out, phrase
-    # the shipped traces were recorded with torch's update, slower than the numpy default
+    # the CartPole traces are the default workload's, numpy update included
+    assert "warning" not in out, out
+    # the shipped MuJoCo traces were recorded with torch's update, slower than numpy's
+    mujoco = ("--env", "Hopper-v5", "--backend", "local", "--preset", "mujoco")
+    code, out = plan(*mujoco)
+    assert code == 0, out
     assert "numpy_update: True (the traces': False; their learner" in out
-    code, out = plan("--env", "CartPole-v1", "--backend", "local", "--no-numpy-update")
+    code, out = plan(*mujoco, "--no-numpy-update")
     assert code == 0 and "warning" not in out, out
 
 

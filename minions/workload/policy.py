@@ -1,6 +1,7 @@
 """The actor-critic: separate policy and critic networks, as in the paper.
 
-Vector observations: two MLPs (the paper's 2 x 256 tanh). Image
+Vector observations: two tanh MLPs (the paper's 2 x 256; CartPole's default
+2 x 64). Image
 observations (uint8, e.g. Atari's 4 x 84 x 84 frame stack): two CNNs of
 the paper's shape, three conv layers with 8x8, 4x4 and 11x11 kernels and
 ReLU (RLlib's default filters for 84x84 input, which the paper used).
