@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from collections.abc import Callable
 from pathlib import Path
 
@@ -189,6 +190,26 @@ def test_shipped_traces_more_actors_fewer_rounds() -> None:
         assert all(1 <= h.actors <= 8 for r in results for h in r.history)
         rounds[n] = np.mean([r.rounds for r in results])
     assert rounds[8] < rounds[1]
+
+
+def test_simulated_runs_reach_the_target_when_the_recorded_runs_did() -> None:
+    """The reward curve is picked for the round at which runs reach the target, the
+    figure a forecast is about. On the shipped CartPole runs, picking it by the reward
+    error alone made 4 actors take a median 12 simulated rounds where the recorded runs
+    took 5 or 6 (2.4x); now 8. Closer is out of a curve's reach: the default preset was
+    tuned for 4 actors, which take fewer rounds than 8 here, and the curve's progress
+    per round rises with the batch."""
+    traces = load_traces(env_id="CartPole-v1")
+    model = WorkloadModel.fit(traces)
+    env = SimEnv(model, SimSettings(max_actors=8))
+    for n in (1, 2, 4, 8):
+        real = statistics.median(
+            next(r.round for r in t.rounds if r.reward is not None and r.reward >= model.target)
+            for t in traces if t.rounds[0].actors == n)
+        run = load_config(None, {"max_actors": "8", "actors": str(n)}).run
+        simulated = statistics.median(
+            simulate(env, load_scheduler("fixed", run), seed).rounds for seed in range(30))
+        assert abs(math.log(simulated / real)) <= math.log(1.7), (n, simulated, real)
 
 
 def test_trace_errors_say_what_to_do(tmp_path: Path) -> None:

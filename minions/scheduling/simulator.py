@@ -57,6 +57,10 @@ MARGINS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 HALVES = (0.0, 256.0, 512.0, 1024.0, 2048.0, 4096.0, 8192.0, 16384.0, 32768.0, 65536.0)
 """Samples at which a round makes half a full round's progress, tried for the reward curve
 (0: every round counts as one, whatever its batch)."""
+CROSSING_PATHS = 32
+_CROSSING_NOISE = np.random.default_rng(0).standard_normal((CROSSING_PATHS, 1 + 1000))
+"""Fixed standard normal draws (a run offset, then one per round, up to 1,000 rounds)
+for _Crossings.error: the same for every fit, so fits compare on equal luck."""
 
 
 def effective_rounds(batches: np.ndarray, half: float) -> float:
@@ -66,6 +70,73 @@ def effective_rounds(batches: np.ndarray, half: float) -> float:
     if half <= 0:
         return float(len(batches))
     return float(np.sum(batches / (batches + half)))
+
+
+def curve_paths(half: float, batches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """log samples and log effective rounds after each round of a run of these batches,
+    its last batch repeated beyond them to twice its rounds: where the reward curve is
+    looked at for the round it reaches a target."""
+    rounds = np.concatenate([batches, np.full(len(batches), batches[-1])])
+    k = np.cumsum(rounds / (rounds + half)) if half > 0 else np.arange(1.0, len(rounds) + 1)
+    return np.log(np.cumsum(rounds)), np.log(k)
+
+
+def _logit_of(target: float, lo: float, hi: float) -> float:
+    frac = (target - lo) / (hi - lo)
+    return math.inf if frac >= 1 else -math.inf if frac <= 0 else math.log(frac / (1 - frac))
+
+
+def rounds_to(target: float, lo: float, hi: float, coef: tuple[float, float, float],
+              half: float, batches: np.ndarray) -> int:
+    """The first round at which the noise-free curve reaches `target` for a run of these
+    batches (curve_paths' rounds; all of them when it never does)."""
+    log_s, log_k = curve_paths(half, batches)
+    reached = np.nonzero(coef[0] + coef[1] * log_s + coef[2] * log_k
+                         >= _logit_of(target, lo, hi))[0]
+    return int(reached[0]) + 1 if len(reached) else len(log_s)
+
+
+@dataclass(frozen=True)
+class _Crossings:
+    """The recorded runs that reached the target, as the reward curve of one HALVES value
+    sees them: curve_paths of each (padded to one length) and the round it got there."""
+
+    log_s: np.ndarray
+    log_k: np.ndarray
+    valid: np.ndarray
+    lengths: np.ndarray
+    real: np.ndarray
+
+    @classmethod
+    def of(cls, runs: list[tuple[np.ndarray, int]], half: float) -> _Crossings:
+        paths = [curve_paths(half, batches) for batches, _ in runs]
+        width = min(max(len(s) for s, _ in paths), _CROSSING_NOISE.shape[1] - 1)
+        log_s, log_k = np.zeros((len(runs), width)), np.zeros((len(runs), width))
+        valid = np.zeros((len(runs), width), bool)
+        for i, (s, k) in enumerate(paths):
+            n = min(len(s), width)
+            log_s[i, :n], log_k[i, :n], valid[i, :n] = s[:n], k[:n], True
+        return cls(log_s, log_k, valid, valid.sum(axis=1),
+                   np.array([real for _, real in runs], float))
+
+    def error(self, need: float, coef: tuple[float, float, float],
+              sigmas: tuple[float, float]) -> float:
+        """How far the simulator's runs would miss the rounds at which the recorded runs
+        first reached the target (logit `need`): the summed squared log ratio of the
+        median simulated round to the real one. The simulated runs are CROSSING_PATHS
+        draws of the curve's noise (a run offset and one per round, `sigmas`), the same
+        for every fit compared, and each stops at the first round whose noisy reward
+        reaches the target, as SimEnv's do: near the ceiling that noise makes runs reach
+        a target sooner than the noise-free curve does."""
+        c, a, b = coef
+        z = np.where(self.valid, c + a * self.log_s + b * self.log_k, -np.inf)
+        width = z.shape[1]
+        noisy = (z[:, None, :] + sigmas[0] * _CROSSING_NOISE[None, :, :1]
+                 + sigmas[1] * _CROSSING_NOISE[None, :, 1:width + 1])
+        reached = noisy >= need
+        rounds = np.where(reached.any(axis=2), reached.argmax(axis=2) + 1,
+                          self.lengths[:, None])
+        return float(np.sum(np.log(np.median(rounds, axis=1) / self.real) ** 2))
 
 
 def theil_sen(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -203,8 +274,12 @@ class WorkloadModel:
                 if r.bytes_to_learner and r.env_steps]
         target = next((t.target for t in traces if t.target is not None), None)
         rewards = np.array([p[2] for p in points])
+        runs = [(np.array([r.env_steps for r in t.rounds], float), first)
+                for t in traces if target is not None and (first := next(
+                    (r.round for r in t.rounds if r.reward is not None
+                     and r.reward >= target), 0))]
         lo, hi, coef, sigma_run, sigma_round, half = cls._fit_reward_curve(
-            points, batches, rewards)
+            points, batches, rewards, runs, target)
         return cls(
             env_id=traces[0].env_id,
             target=float(target if target is not None else rewards.max()),
@@ -234,31 +309,49 @@ class WorkloadModel:
 
     @classmethod
     def _fit_reward_curve(cls, points: list[tuple[float, float, float, int]],
-                          batches: list[np.ndarray], rewards: np.ndarray
+                          batches: list[np.ndarray], rewards: np.ndarray,
+                          runs: list[tuple[np.ndarray, int]], target: float | None
                           ) -> tuple[float, float, tuple[float, float, float], float, float,
                                      float]:
         """The curve's floor and ceiling are not observed, only approached: try margins
-        beyond the recorded range, and each HALVES value for the effective rounds, and
-        keep the fit with the least squared reward error."""
+        beyond the recorded range, and each HALVES value for the effective rounds.
+
+        Each is a least-squares fit in logit space, which the many early rounds
+        dominate; near the ceiling the logistic is steep, so fits of almost the same
+        reward error reach the target rounds apart. So the fit kept is the one whose
+        simulated runs reach the target nearest the rounds at which the recorded runs
+        did (`runs`: a run's batches and that round; _Crossings.error), the figure a
+        forecast is about; the squared reward error breaks ties and decides alone when
+        no run reached the target. On the shipped CartPole runs (2026-12-21) the
+        reward error alone put 4 actors at 12 rounds to 475 where the recorded runs
+        took 5 or 6, and the worst held-out error of bench/simulator.py validate was
+        82%; with this choice 8 rounds and 35%."""
         span = max(float(np.ptp(rewards)), 1e-6)
         best: tuple[float, ...] | None = None
+        best_key = (math.inf, math.inf)
         log_s = np.log([p[0] for p in points])
         for half in HALVES:
             effective = [(s, effective_rounds(b, half), r, ti)
                          for (s, _, r, ti), b in zip(points, batches, strict=True)]
             log_k = np.log([p[1] for p in effective])
+            crossings = _Crossings.of(runs, half) if target is not None and runs else None
             for lo_margin in MARGINS:
                 for hi_margin in MARGINS:
                     lo = float(rewards.min()) - lo_margin * span
                     hi = float(rewards.max()) + hi_margin * span
                     coef, sigma_run, sigma_round = cls._fit_reward(effective, lo, hi)
+                    crossing = 0.0 if crossings is None or target is None else \
+                        crossings.error(_logit_of(target, lo, hi), coef,
+                                        (sigma_run, sigma_round))
                     c, a, b = coef
                     z = c + a * log_s + b * log_k
                     error = float(np.sum((lo + (hi - lo) / (1 + np.exp(-z)) - rewards) ** 2))
-                    if best is None or error < best[0] - 1e-9:
-                        best = (error, lo, hi, c, a, b, sigma_run, sigma_round, half)
+                    key = (round(crossing, 9), error)
+                    if best is None or key < best_key:
+                        best_key = key
+                        best = (lo, hi, c, a, b, sigma_run, sigma_round, half)
         assert best is not None
-        _, lo, hi, c, a, b, sigma_run, sigma_round, half = best
+        lo, hi, c, a, b, sigma_run, sigma_round, half = best
         return lo, hi, (c, a, b), sigma_run, sigma_round, half
 
     @staticmethod
