@@ -325,7 +325,7 @@ class WorkloadModel:
         no run reached the target. On the shipped CartPole runs (2026-12-21) the
         reward error alone put 4 actors at 12 rounds to 475 where the recorded runs
         took 5 or 6, and the worst held-out error of bench/simulator.py validate was
-        82%; with this choice 8 rounds and 35%."""
+        82%; with this choice 8 rounds and 31%."""
         span = max(float(np.ptp(rewards)), 1e-6)
         best: tuple[float, ...] | None = None
         best_key = (math.inf, math.inf)
