@@ -21,7 +21,9 @@ one that recorded the traces):
   logistic curve R = lo + (hi - lo) * sigmoid(c + a log S + b log K), fitted
   by least squares in logit space with a >= 0 (more samples never lower the
   reward; K saturates in a round's batch, effective_rounds), with noise from
-  the residuals: one offset per run (runs differ) and one per round;
+  the residuals: one offset per run (runs differ) and one per round; of the
+  fits over a grid of floors, ceilings and K's half-batch, the one kept is
+  the one whose simulated runs reach the target when the recorded ones did;
 - loss and KL taken from the recorded round nearest in reward and actors;
 - the bill as the trainer's warm pool makes it: every instance held (warm
   actors stay until unused for warm_ttl_s, the learner stays) is billed for
@@ -74,8 +76,8 @@ def effective_rounds(batches: np.ndarray, half: float) -> float:
 
 def curve_paths(half: float, batches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """log samples and log effective rounds after each round of a run of these batches,
-    its last batch repeated beyond them to twice its rounds: where the reward curve is
-    looked at for the round it reaches a target."""
+    its last batch repeated beyond them to twice its rounds: where _Crossings looks for
+    the round at which the reward curve reaches a target."""
     rounds = np.concatenate([batches, np.full(len(batches), batches[-1])])
     k = np.cumsum(rounds / (rounds + half)) if half > 0 else np.arange(1.0, len(rounds) + 1)
     return np.log(np.cumsum(rounds)), np.log(k)
@@ -84,16 +86,6 @@ def curve_paths(half: float, batches: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def _logit_of(target: float, lo: float, hi: float) -> float:
     frac = (target - lo) / (hi - lo)
     return math.inf if frac >= 1 else -math.inf if frac <= 0 else math.log(frac / (1 - frac))
-
-
-def rounds_to(target: float, lo: float, hi: float, coef: tuple[float, float, float],
-              half: float, batches: np.ndarray) -> int:
-    """The first round at which the noise-free curve reaches `target` for a run of these
-    batches (curve_paths' rounds; all of them when it never does)."""
-    log_s, log_k = curve_paths(half, batches)
-    reached = np.nonzero(coef[0] + coef[1] * log_s + coef[2] * log_k
-                         >= _logit_of(target, lo, hi))[0]
-    return int(reached[0]) + 1 if len(reached) else len(log_s)
 
 
 @dataclass(frozen=True)
