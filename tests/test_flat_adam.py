@@ -122,23 +122,18 @@ def test_refuses_what_it_would_not_compute_alike() -> None:
 
 NO_DYNAMO = """
 import sys
-import numpy as np
 from minions.config import WorkloadConfig
 from minions.runtime.functions import warm_up
-from minions.workload.envs import describe
+from minions.workload.envs import describe, make_vector_env
 from minions.workload.policy import ActorCritic
 from minions.workload.ppo import make_optimizer, ppo_update
+from minions.workload.rollout import sample
 from minions.workload.state import load_optimizer, optimizer_to_arrays
 
 warm_up("learner")
-rng = np.random.default_rng(0)
-T, N = 8, 2
-batch = {"obs": rng.normal(size=(T, N, 4)).astype(np.float32),
-         "actions": rng.integers(0, 2, size=(T, N)).astype(np.int64),
-         "logp": np.full((T, N), -0.69, np.float32),
-         "values": np.zeros((T, N), np.float32), "rewards": np.ones((T, N), np.float32),
-         "bootstrap": np.zeros((T, N), np.float32), "dones": np.zeros((T, N), np.float32),
-         "last_values": np.zeros(N, np.float32)}
+envs = make_vector_env("CartPole-v1", 2)
+batch = sample(ActorCritic(describe("CartPole-v1"), (8,)), envs, 8, 0.99, seed=0).arrays
+envs.close()
 for numpy_update in (True, False):
     cfg = WorkloadConfig(hidden_sizes=(8,), minibatch_size=8, epochs=2,
                          numpy_update=numpy_update)

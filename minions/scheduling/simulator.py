@@ -90,9 +90,10 @@ def _logit_of(target: float, lo: float, hi: float) -> float:
 
 @dataclass(frozen=True)
 class _Crossings:
-    """The recorded runs that reached the target, as the reward curve of one HALVES value
+    """The recorded runs that reached `target`, as the reward curve of one HALVES value
     sees them: curve_paths of each (padded to one length) and the round it got there."""
 
+    target: float
     log_s: np.ndarray
     log_k: np.ndarray
     valid: np.ndarray
@@ -100,7 +101,7 @@ class _Crossings:
     real: np.ndarray
 
     @classmethod
-    def of(cls, runs: list[tuple[np.ndarray, int]], half: float) -> _Crossings:
+    def of(cls, target: float, runs: list[tuple[np.ndarray, int]], half: float) -> _Crossings:
         paths = [curve_paths(half, batches) for batches, _ in runs]
         width = min(max(len(s) for s, _ in paths), _CROSSING_NOISE.shape[1] - 1)
         log_s, log_k = np.zeros((len(runs), width)), np.zeros((len(runs), width))
@@ -108,24 +109,24 @@ class _Crossings:
         for i, (s, k) in enumerate(paths):
             n = min(len(s), width)
             log_s[i, :n], log_k[i, :n], valid[i, :n] = s[:n], k[:n], True
-        return cls(log_s, log_k, valid, valid.sum(axis=1),
+        return cls(target, log_s, log_k, valid, valid.sum(axis=1),
                    np.array([real for _, real in runs], float))
 
-    def error(self, need: float, coef: tuple[float, float, float],
+    def error(self, lo: float, hi: float, coef: tuple[float, float, float],
               sigmas: tuple[float, float]) -> float:
-        """How far the simulator's runs would miss the rounds at which the recorded runs
-        first reached the target (logit `need`): the summed squared log ratio of the
-        median simulated round to the real one. The simulated runs are CROSSING_PATHS
-        draws of the curve's noise (a run offset and one per round, `sigmas`), the same
-        for every fit compared, and each stops at the first round whose noisy reward
-        reaches the target, as SimEnv's do: near the ceiling that noise makes runs reach
-        a target sooner than the noise-free curve does."""
+        """How far the simulator's runs on the curve (floor `lo`, ceiling `hi`) would
+        miss the rounds at which the recorded runs first reached the target: the summed
+        squared log ratio of the median simulated round to the real one. The simulated
+        runs are CROSSING_PATHS draws of the curve's noise (a run offset and one per
+        round, `sigmas`), the same for every fit compared, and each stops at the first
+        round whose noisy reward reaches the target, as SimEnv's do: near the ceiling
+        that noise makes runs reach a target sooner than the noise-free curve does."""
         c, a, b = coef
         z = np.where(self.valid, c + a * self.log_s + b * self.log_k, -np.inf)
         width = z.shape[1]
         noisy = (z[:, None, :] + sigmas[0] * _CROSSING_NOISE[None, :, :1]
                  + sigmas[1] * _CROSSING_NOISE[None, :, 1:width + 1])
-        reached = noisy >= need
+        reached = noisy >= _logit_of(self.target, lo, hi)
         rounds = np.where(reached.any(axis=2), reached.argmax(axis=2) + 1,
                           self.lengths[:, None])
         return float(np.sum(np.log(np.median(rounds, axis=1) / self.real) ** 2))
@@ -326,15 +327,15 @@ class WorkloadModel:
             effective = [(s, effective_rounds(b, half), r, ti)
                          for (s, _, r, ti), b in zip(points, batches, strict=True)]
             log_k = np.log([p[1] for p in effective])
-            crossings = _Crossings.of(runs, half) if target is not None and runs else None
+            crossings = _Crossings.of(target, runs, half) if target is not None and runs \
+                else None
             for lo_margin in MARGINS:
                 for hi_margin in MARGINS:
                     lo = float(rewards.min()) - lo_margin * span
                     hi = float(rewards.max()) + hi_margin * span
                     coef, sigma_run, sigma_round = cls._fit_reward(effective, lo, hi)
-                    crossing = 0.0 if crossings is None or target is None else \
-                        crossings.error(_logit_of(target, lo, hi), coef,
-                                        (sigma_run, sigma_round))
+                    crossing = 0.0 if crossings is None else \
+                        crossings.error(lo, hi, coef, (sigma_run, sigma_round))
                     c, a, b = coef
                     z = c + a * log_s + b * log_k
                     error = float(np.sum((lo + (hi - lo) / (1 + np.exp(-z)) - rewards) ** 2))
