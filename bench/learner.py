@@ -1,6 +1,6 @@
 """Where a learner's update time goes: torch threads on a shared machine, and minibatch size.
 
-Five measurements, each in its own subprocess (torch's thread pool is set
+Six measurements, each in its own subprocess (torch's thread pool is set
 once per process), one after the other, with the 1-minute load average
 printed before each:
 
@@ -35,15 +35,21 @@ printed before each:
             torch.optim.Adam(fused=True) + clip_grad_norm_ over the parameters,
             against minions.workload.flat_adam.FlatAdam (what ppo_update uses),
             interleaved, --repeats blocks of 640 steps.
+  cnn       an Atari-sized update (--preset atari: 4 actors x 8 envs x 128
+            steps of 4 x 84 x 84 frames, 4 epochs of minibatch 256) with the
+            paper's two CNNs and with one shared trunk (shared_trunk, the
+            preset's default), on 1 and 2 threads. `--profile` adds torch's
+            profiler table for the two CNNs on 2 threads.
 
 Medians over --repeats updates or blocks (after a warm-up one). Random
 observations and rewards of the right shapes: the time of an update does
 not depend on their values.
 
-    .venv/bin/python bench/learner.py                 # all five, 3 repeats
+    .venv/bin/python bench/learner.py                 # all six, 3 repeats
     .venv/bin/python bench/learner.py minibatch --profile
     .venv/bin/python bench/learner.py optimizer --repeats 5
     .venv/bin/python bench/learner.py numpy
+    .venv/bin/python bench/learner.py cnn
 """
 
 from __future__ import annotations
@@ -83,6 +89,17 @@ def rollout(steps: int, envs: int, obs_dim: int, act_dim: int | None) -> dict[st
             "rewards": rng.standard_normal((steps, envs)).astype(np.float32),
             "bootstrap": np.zeros((steps, envs), np.float32),
             "dones": rng.random((steps, envs)) < 0.01, "last_values": np.zeros(envs, np.float32)}
+
+
+def frames_rollout(steps: int, envs: int, actions: int) -> dict[str, Any]:
+    """`rollout` with uint8 frames (4 x 84 x 84) and Discrete actions, for the CNN."""
+    import numpy as np
+
+    batch = rollout(steps, envs, 1, None)
+    rng = np.random.default_rng(1)
+    batch["obs"] = rng.integers(0, 256, (steps, envs, 4, 84, 84), dtype=np.uint8)
+    batch["actions"] = rng.integers(0, actions, (steps, envs))
+    return batch
 
 
 def optimizer_worker(repeats: int) -> None:
@@ -207,6 +224,11 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
             "env_id": "Hopper-v5", "hidden_sizes": [64, 64], "normalize_obs": False,
             "scale_rewards": False}).workload
         batch = rollout(cfg.steps_per_env, 2, 11, 3)
+    elif task in ("cnn", "cnn-shared"):
+        cfg = load_config(None, {"preset": "atari"}, {
+            "env_id": "SpaceInvadersNoFrameskip-v4", "shared_trunk": task == "cnn-shared"},
+        ).workload
+        batch = frames_rollout(cfg.steps_per_env, 4 * cfg.num_envs, 6)
     elif task == "numpy":
         preset, env_id, actors, obs_dim, act_dim = NUMPY_CASES[case]
         cfg = load_config(None, {"preset": preset}, {"env_id": env_id}).workload
@@ -216,7 +238,7 @@ def worker(task: str, threads: int, minibatch: int, repeats: int, profile: bool,
                           {"env_id": "Hopper-v5", "minibatch_size": minibatch}).workload
         batch = rollout(cfg.steps_per_env, 4, 11, 3)
     cfg = dataclasses.replace(cfg, numpy_update=update == "numpy")
-    model = ActorCritic(describe(cfg.env_id), cfg.hidden_sizes, cfg.normalize_obs)
+    model = ActorCritic.for_workload(describe(cfg.env_id), cfg)
     optimizer = make_optimizer(model, cfg)
     ppo_update(model, optimizer, batch, cfg, 0.0, 0)  # warm-up
     times = []
@@ -287,10 +309,10 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", nargs="?", default="all",
                         choices=("threads", "minibatch", "small", "numpy", "optimizer",
-                                 "all"))
+                                 "cnn", "all"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", action="store_true")
-    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # a task, cnn-shared
     parser.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--minibatch", type=int, default=64, help=argparse.SUPPRESS)
     parser.add_argument("--mid", default="", choices=("", "fixed", "fitted", "chosen",
@@ -374,6 +396,20 @@ def main(argv: list[str] | None = None) -> int:
         rows = [[name, f"{r[name] * 1e6:.1f}"] for name in ("torch", "flat")]
         print(table(f"one clip + Adam step on Hopper's 2 x 64 policy, us (load1 "
                     f"{r['load1']:.2f})", ["optimizer", "us"], rows))
+    if args.task in ("cnn", "all"):
+        rows = []
+        for threads in (2, 1):
+            # the two kinds interleaved, a process each per repeat (one warm-up update each)
+            seen: dict[str, list[dict[str, Any]]] = {"cnn": [], "cnn-shared": []}
+            for repeat in range(args.repeats):
+                for kind, results in seen.items():
+                    results.append(measure(kind, threads, 1, profile=args.profile
+                                           and kind == "cnn" and threads == 2 and not repeat))
+            two, shared = (median([r["median_s"] for r in seen[k]]) for k in seen)
+            rows.append([threads, f"{two:.2f}", f"{shared:.2f}", f"{shared / two:.2f}",
+                         f"{median([r['load1'] for r in seen['cnn']]):.2f}"])
+        print(table("Atari-sized update (atari preset, 4,096 frames), median s",
+                    ["threads", "two CNNs s", "shared trunk s", "shared / two", "load1"], rows))
     return 0
 
 

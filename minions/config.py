@@ -96,6 +96,10 @@ class WorkloadConfig:
         (64, 64), "hidden layer widths of the policy and of the critic (tanh MLPs)",
         _check_hidden_sizes,
     )
+    shared_trunk: bool = opt(False, "image observations: one CNN under the policy's and the "
+                                    "critic's linear heads (CleanRL's and SB3's Atari "
+                                    "network; a learner step about 2x faster) instead of the "
+                                    "paper's two CNNs")
     learning_rate: float = opt(3e-3, "Adam learning rate of the policy and critic", positive, "lr")
     gamma: float = opt(0.99, "discount factor", unit_interval)
     gae_lambda: float = opt(0.97, "GAE lambda", unit_interval)
@@ -204,9 +208,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     # samples, the learning rate annealed to 0, a lost life terminal for the learner
     # as EpisodicLifeEnv makes it). Games go on across rounds
     # (continue_episodes): with every round starting new games, 128 steps would end none
-    # and the policy would never see a game past its first 512 frames.
+    # and the policy would never see a game past its first 512 frames. One CNN under
+    # both heads, as CleanRL's network (the paper's two CNNs: preset paper, or
+    # shared_trunk = false).
     "atari": {
         "num_envs": 8, "steps_per_env": 128, "clip_rewards": True, "continue_episodes": True,
+        "shared_trunk": True,
         "anneal_lr": True, "terminal_on_life_loss": True,
         "learning_rate": 2.5e-4, "gamma": 0.99, "gae_lambda": 0.95, "clip_coef": 0.1,
         "epochs": 4, "minibatch_size": 256, "ent_coef": 0.01, "vf_coef": 0.5,

@@ -72,7 +72,7 @@ class DeterministicPolicy(nn.Module):
         model = policy.model
         self.discrete = policy.space.discrete
         self.normalize_obs = bool(model.normalize_obs)
-        self.actor = copy.deepcopy(model.actor).eval()
+        self.actor = copy.deepcopy(model.policy_network()).eval()
         self.register_buffer("obs_mean", model.obs_mean.detach().clone())
         self.register_buffer("obs_var", model.obs_var.detach().clone())
         space = policy.space

@@ -61,8 +61,7 @@ class Policy:
         """The policy that `weights` (ActorCritic state, statistics buffers included)
         make for `workload` on `space`; raises WireError when they do not fit."""
         with torch.random.fork_rng(devices=[]):  # the init must not move the caller's RNG
-            model = ActorCritic(space, workload.hidden_sizes, workload.normalize_obs,
-                                workload.log_std_init)
+            model = ActorCritic.for_workload(space, workload)
         load_weights(model, weights)
         return cls(workload, space, model)
 

@@ -519,7 +519,7 @@ class Trainer:
         from minions.workload.state import weights_to_arrays
 
         torch.manual_seed(run.seed)
-        model = ActorCritic(self.space, cfg.hidden_sizes, cfg.normalize_obs, cfg.log_std_init)
+        model = ActorCritic.for_workload(self.space, cfg)
         return TrainingState(
             round=0, env_steps=0, weights=weights_to_arrays(model),
             # a fresh Adam holds no state yet; building one here would import torch._dynamo

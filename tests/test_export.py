@@ -120,12 +120,15 @@ def test_a_box_run_exports_normalisation_and_clipping(pendulum_run: Path, tmp_pa
         check_onnx(onnx_file, other, obs)
 
 
-def test_an_atari_cnn_exports_with_uint8_frames_in(tmp_path: Path) -> None:
-    workload = WorkloadConfig(env_id="ALE/Pong-v5")
+@pytest.mark.parametrize("shared, head", [(False, "actor.10.weight"), (True, "actor.weight")],
+                         ids=["two-cnns", "shared-trunk"])
+def test_an_atari_cnn_exports_with_uint8_frames_in(tmp_path: Path, shared: bool,
+                                                   head: str) -> None:
+    workload = WorkloadConfig(env_id="ALE/Pong-v5", shared_trunk=shared)
     space = describe(workload.env_id)
     torch.manual_seed(0)
-    weights = weights_to_arrays(ActorCritic(space, workload.hidden_sizes))
-    weights["actor.10.weight"] *= 100  # fresh logits are near-ties; make the argmax clear
+    weights = weights_to_arrays(ActorCritic.for_workload(space, workload))
+    weights[head] *= 100  # fresh logits are near-ties; make the argmax clear
     policy = Policy.from_weights(workload, space, weights)
     exported = export(policy, "onnx", tmp_path / "pong.onnx", check_observations=32)
     assert exported.checked_on == 32

@@ -225,6 +225,13 @@ def test_plan_text_says_what_it_rests_on() -> None:
     assert "numpy_update: True (the traces': False; their learner" in out
     code, out = plan(*mujoco, "--no-numpy-update")
     assert code == 0 and "warning" not in out, out
+    # and the SpaceInvaders traces with the paper's two CNNs, before the shared trunk
+    atari = ("--env", "SpaceInvadersNoFrameskip-v4", "--backend", "local", "--preset", "atari")
+    code, out = plan(*atari)
+    assert code == 0, out
+    assert "shared_trunk: True (the traces': False; their learner updated the paper's two" in out
+    code, out = plan(*atari, "--no-shared-trunk")
+    assert code == 0 and "shared_trunk" not in out, out
 
 
 def test_plan_says_when_its_target_is_beyond_what_the_traces_recorded() -> None:

@@ -62,7 +62,7 @@ def pendulum() -> tuple[ActorCritic, dict[str, np.ndarray]]:
 def batch(arrays: dict[str, np.ndarray], cfg: WorkloadConfig) -> tuple[torch.Tensor, ...]:
     adv, ret = gae(arrays["rewards"], arrays["values"], arrays["dones"], arrays["last_values"],
                    cfg.gamma, cfg.gae_lambda)
-    obs = torch.from_numpy(arrays["obs"].reshape(-1, arrays["obs"].shape[-1]))
+    obs = torch.from_numpy(arrays["obs"].reshape(-1, *arrays["obs"].shape[2:]))
     actions = torch.from_numpy(arrays["actions"].reshape(-1, *arrays["actions"].shape[2:]))
     logp = torch.from_numpy(arrays["logp"].reshape(-1))
     return obs, actions, logp, torch.from_numpy(adv.reshape(-1)), torch.from_numpy(ret.reshape(-1))
@@ -104,6 +104,30 @@ def test_update_improves_the_objective_and_changes_the_policy(cartpole) -> None:
     changed = [not torch.equal(a, b) for a, b in zip(base.parameters(), model.parameters(),
                                                      strict=True)]
     assert all(changed)
+
+
+def test_a_shared_cnn_trunk_update_improves_the_objective_and_trains_the_trunk() -> None:
+    torch.manual_seed(0)
+    base = ActorCritic(describe("ALE/Pong-v5"), (), shared_trunk=True)
+    envs = make_vector_env("ALE/Pong-v5", 2)
+    arrays = dict(sample(base, envs, 32, 0.99, seed=0).arrays)
+    envs.close()
+    # Pong scores nothing in 32 frames: fixed random rewards give the critic targets
+    arrays["rewards"] = np.random.default_rng(0).standard_normal((32, 2)).astype(np.float32)
+    cfg = config(shared_trunk=True, minibatch_size=16, learning_rate=2.5e-4)
+    model = copy.deepcopy(base)
+    surrogate0, value_loss0 = surrogate_and_value_loss(model, arrays, cfg)
+
+    stats = ppo_update(model, make_optimizer(model, cfg), arrays, cfg, kl_coef=0.0, seed=0)
+
+    surrogate1, value_loss1 = surrogate_and_value_loss(model, arrays, cfg)
+    assert surrogate1 > surrogate0 + 1e-3
+    assert value_loss1 < 0.97 * value_loss0
+    assert stats.samples == 64 and stats.kl > 0 and math.isfinite(stats.loss)
+    before, after = (dict(m.named_parameters()) for m in (base, model))
+    for part in ("trunk", "actor", "critic"):
+        assert all(not torch.equal(before[name], after[name]) for name in before
+                   if name.startswith(part + ".")), part
 
 
 def test_update_is_deterministic_given_its_seed(cartpole) -> None:  # type: ignore[no-untyped-def]

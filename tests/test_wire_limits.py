@@ -161,16 +161,21 @@ def test_long_array_names_are_refused() -> None:
 # ----------------------------------------------------------------------------- policy size
 
 
-@pytest.mark.parametrize("space, hidden", [
-    (SpaceInfo((4,), True, 2), (64, 64)),
-    (SpaceInfo((17,), False, 6), (256, 256)),
-    (SpaceInfo((4, 84, 84), True, 18, image=True), (256, 256)),
-    (SpaceInfo((84, 84), True, 6, image=True), (256,)),
-    (SpaceInfo((3, 100, 90), False, 3, image=True), (256,)),
-], ids=["cartpole", "mujoco", "atari", "gray-frame", "color-box"])
-def test_policy_size_is_the_built_policys(space: SpaceInfo, hidden: tuple[int, ...]) -> None:
-    built = ActorCritic(space, hidden)
-    assert policy_size(space, hidden) == sum(t.numel() for t in built.state_dict().values())
+@pytest.mark.parametrize("space, hidden, shared", [
+    (SpaceInfo((4,), True, 2), (64, 64), False),
+    (SpaceInfo((17,), False, 6), (256, 256), False),
+    (SpaceInfo((4, 84, 84), True, 18, image=True), (256, 256), False),
+    (SpaceInfo((4, 84, 84), True, 18, image=True), (256, 256), True),
+    (SpaceInfo((84, 84), True, 6, image=True), (256,), False),
+    (SpaceInfo((3, 100, 90), False, 3, image=True), (256,), False),
+    (SpaceInfo((3, 100, 90), False, 3, image=True), (256,), True),
+], ids=["cartpole", "mujoco", "atari", "atari-shared", "gray-frame", "color-box",
+        "color-box-shared"])
+def test_policy_size_is_the_built_policys(space: SpaceInfo, hidden: tuple[int, ...],
+                                          shared: bool) -> None:
+    built = ActorCritic(space, hidden, shared_trunk=shared)
+    assert policy_size(space, hidden, shared) == sum(t.numel()
+                                                     for t in built.state_dict().values())
 
 
 def test_a_policy_over_the_cap_is_refused_before_it_is_built() -> None:

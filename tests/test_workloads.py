@@ -72,8 +72,9 @@ def test_atari_task_completes_a_round_with_frames_as_uint8(tmp_path: Path, env_i
     assert np.isfinite(metrics[0]["learner_loss"])
     # the learner got the weights (first round: no optimizer state yet) and 16
     # stacked frames of 4 x 84 x 84 bytes, compressed to less than half
-    weights = sum(p.numel() * 4 for p in ActorCritic(describe(env_id), (256,)).state_dict()
-                  .values())
+    # (the preset's one shared trunk: the paper's two CNNs would be twice the bytes)
+    weights = sum(p.numel() * 4 for p in ActorCritic(describe(env_id), (256,),
+                                                     shared_trunk=True).state_dict().values())
     frames = 16 * 4 * 84 * 84
     assert weights < metrics[0]["bytes_to_learner"] < weights + frames / 2
 
@@ -92,6 +93,44 @@ def test_atari_preprocessing_and_the_papers_cnn() -> None:
     assert rollout.arrays["obs"].dtype == np.uint8
     assert rollout.arrays["obs"].shape == (6, 2, 4, 84, 84)
     assert rollout.arrays["obs"].max() > 0
+
+
+def test_a_shared_trunk_is_one_cnn_under_a_policy_and_a_value_head() -> None:
+    space = describe("ALE/SpaceInvaders-v5")
+    torch.manual_seed(0)
+    model = ActorCritic(space, (), shared_trunk=True)
+    convs = [m for m in model.trunk if isinstance(m, torch.nn.Conv2d)]
+    assert [c.kernel_size for c in convs] == [(8, 8), (4, 4), (11, 11)]
+    assert isinstance(model.actor, torch.nn.Linear) and model.actor.out_features == 6
+    assert isinstance(model.critic, torch.nn.Linear) and model.critic.out_features == 1
+    two = ActorCritic(space, ())
+    trunk = sum(p.numel() for p in model.trunk.parameters())
+    assert sum(p.numel() for p in model.parameters()) == \
+        sum(p.numel() for p in two.parameters()) - trunk
+    # both heads read the same features, and both losses train the trunk
+    frames = torch.randint(0, 256, (8, 4, 84, 84), dtype=torch.uint8)
+    features = model.trunk(frames)
+    torch.testing.assert_close(model.dist_params(frames), model.actor(features))
+    torch.testing.assert_close(model.value(frames), model.critic(features).squeeze(-1))
+    for loss in (model.value(frames).sum(), model.dist_params(frames)[:, 0].sum()):
+        model.zero_grad()
+        loss.backward()
+        assert all(p.grad is not None and p.grad.abs().sum() > 0
+                   for p in model.trunk.parameters())
+
+
+def test_the_atari_preset_shares_the_trunk_and_the_paper_preset_does_not() -> None:
+    space = describe("ALE/Qbert-v5")
+    for preset, shared in (("atari", True), ("paper", False)):
+        cfg = load_config(None, {"preset": preset}, {"env_id": "ALE/Qbert-v5"}).workload
+        model = ActorCritic.for_workload(space, cfg)
+        assert cfg.shared_trunk is shared
+        assert isinstance(model.trunk, torch.nn.Identity) is not shared
+
+
+def test_a_shared_trunk_is_refused_for_vector_observations() -> None:
+    with pytest.raises(WorkloadError, match=r"shared_trunk is for image.*shared_trunk = false"):
+        ActorCritic(describe("CartPole-v1"), (64, 64), shared_trunk=True)
 
 
 def test_image_policy_refuses_obs_normalisation() -> None:

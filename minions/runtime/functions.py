@@ -118,12 +118,13 @@ class _Policies:
     """One policy module per (env id, architecture, normalisation), a few at most."""
 
     def __init__(self) -> None:
-        self._by_key: _LRU[tuple[str, tuple[int, ...], bool], ActorCritic] = _LRU(POLICY_CACHE)
+        self._by_key: _LRU[tuple[str, tuple[int, ...], bool, bool], ActorCritic] = \
+            _LRU(POLICY_CACHE)
 
     def get(self, cfg: WorkloadConfig, space: SpaceInfo) -> ActorCritic:
-        check_policy_size(space, cfg.hidden_sizes)  # before anything is built
-        return self._by_key.get((cfg.env_id, cfg.hidden_sizes, cfg.normalize_obs),
-                                lambda: ActorCritic(space, cfg.hidden_sizes, cfg.normalize_obs))
+        check_policy_size(space, cfg.hidden_sizes, cfg.shared_trunk)  # before anything is built
+        key = (cfg.env_id, cfg.hidden_sizes, cfg.normalize_obs, cfg.shared_trunk)
+        return self._by_key.get(key, lambda: ActorCritic.for_workload(space, cfg))
 
 
 def check_statistics(weights: Arrays) -> None:

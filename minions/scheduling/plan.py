@@ -42,9 +42,13 @@ IGNORED_WORKLOAD_KEYS = {"env_id", "anneal_lr"}
 """Workload keys that do not change a round's cost (the rest are compared with the traces')."""
 RECORDED_BEFORE = {"numpy_update": (False, "their learner took its steps through torch "
                                             "autograd, 1.5-3x slower: the learner's time "
-                                            "forecast is an upper bound")}
+                                            "forecast is an upper bound"),
+                   "shared_trunk": (False, "their learner updated the paper's two CNNs, "
+                                           "about 3x slower than one shared trunk: the "
+                                           "learner's time forecast is an upper bound")}
 """Keys newer than some traces: the value those traces were recorded under, and what the
-difference means (docs/design.md, "Small networks", for numpy_update)."""
+difference means (docs/design.md, "Small networks", for numpy_update; bench/learner.py cnn
+for shared_trunk)."""
 
 
 @dataclass(frozen=True)

@@ -44,9 +44,9 @@ _Layer = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """(weight, bias, weight's gradient, bias's gradient): views of FlatAdam's buffers."""
 
 
-def _layers(net: nn.Sequential) -> list[_Layer]:
+def _layers(net: nn.Module) -> list[_Layer]:
     layers = []
-    for module in net:
+    for module in net.children():
         if isinstance(module, nn.Linear):
             assert module.bias is not None and module.weight.grad is not None \
                 and module.bias.grad is not None

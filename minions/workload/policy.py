@@ -4,7 +4,11 @@ Vector observations: two tanh MLPs (the paper's 2 x 256; CartPole's default
 2 x 64). Image
 observations (uint8, e.g. Atari's 4 x 84 x 84 frame stack): two CNNs of
 the paper's shape, three conv layers with 8x8, 4x4 and 11x11 kernels and
-ReLU (RLlib's default filters for 84x84 input, which the paper used).
+ReLU (RLlib's default filters for 84x84 input, which the paper used), or
+with `shared_trunk` one such CNN under a policy head and a value head, as
+CleanRL's and SB3's Atari networks share theirs: half the convolutions, so
+a minibatch step of 256 frames takes about 0.45x the two CNNs' time
+(bench/learner.py --cnn).
 
 No torch.distributions (its argument validation costs more than the
 forward pass): log-probabilities, entropies and KLs are written out for
@@ -21,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from minions.config import MAX_POLICY_PARAMS
+from minions.config import MAX_POLICY_PARAMS, WorkloadConfig
 from minions.errors import WorkloadError
 from minions.workload.envs import SpaceInfo
 
@@ -60,18 +64,41 @@ def cnn(obs_shape: tuple[int, ...], outputs: int, out_gain: float) -> nn.Sequent
 
     Takes uint8 frames (C, H, W) or (H, W) and scales them to [0, 1] itself.
     """
+    return nn.Sequential(*cnn_trunk(obs_shape), _init(nn.Linear(CNN_FEATURES, outputs), out_gain))
+
+
+def cnn_trunk(obs_shape: tuple[int, ...]) -> nn.Sequential:
+    """`cnn` without its linear output layer: uint8 frames -> CNN_FEATURES features."""
     channels, (h, w) = (obs_shape[0] if len(obs_shape) == 3 else 1), obs_shape[-2:]
-    layers: list[nn.Module] = [_ScaleFrames()]
+    layers: list[nn.Module] = []
     for out_channels, kernel, stride in CNN_FILTERS:
         h, (top, bottom) = _same_padding(h, kernel, stride)
         w, (left, right) = _same_padding(w, kernel, stride)
-        layers += [nn.ZeroPad2d((left, right, top, bottom)),
-                   _init(nn.Conv2d(channels, out_channels, kernel, stride), math.sqrt(2)),
+        pad = nn.ZeroPad2d((left, right, top, bottom))
+        # the first pad runs on the uint8 frames, a quarter of the floats' bytes
+        layers += [pad, _ScaleFrames()] if not layers else [pad]
+        layers += [_init(nn.Conv2d(channels, out_channels, kernel, stride), math.sqrt(2)),
                    nn.ReLU()]
         channels = out_channels
     layers += [_init(nn.Conv2d(channels, CNN_FEATURES, (h, w)), math.sqrt(2)), nn.ReLU(),
-               nn.Flatten(), _init(nn.Linear(CNN_FEATURES, outputs), out_gain)]
+               nn.Flatten()]
     return nn.Sequential(*layers)
+
+
+FORWARD_BATCH = {True: 256, False: 65_536}
+"""Observations per forward of `in_batches` (images, vectors). A CNN's forward over
+4,096 frames at once allocates its activations afresh (hundreds of MB) and took 0.91-0.94 s
+on 2 threads; in slices of 256, 0.34-0.39 s (1 thread: 0.58 s against 0.61-1.03 s in
+slices of 1,024)."""
+
+
+def in_batches(forward: Callable[[torch.Tensor], torch.Tensor], obs: torch.Tensor,
+               image: bool) -> torch.Tensor:
+    """`forward(obs)` over a whole batch (no grad), FORWARD_BATCH observations at a time."""
+    step = FORWARD_BATCH[image]
+    if len(obs) <= step:
+        return forward(obs)
+    return torch.cat([forward(obs[i:i + step]) for i in range(0, len(obs), step)])
 
 
 def _mlp_size(inputs: int, hidden: tuple[int, ...], outputs: int) -> int:
@@ -79,20 +106,21 @@ def _mlp_size(inputs: int, hidden: tuple[int, ...], outputs: int) -> int:
     return sum(a * b + b for a, b in itertools.pairwise(widths))
 
 
-def _cnn_size(obs_shape: tuple[int, ...], outputs: int) -> int:
+def _cnn_trunk_size(obs_shape: tuple[int, ...]) -> int:
     channels, (h, w) = (obs_shape[0] if len(obs_shape) == 3 else 1), obs_shape[-2:]
     size = 0
     for out_channels, kernel, stride in CNN_FILTERS:
         size += channels * out_channels * kernel * kernel + out_channels
         h, w, channels = -(-h // stride), -(-w // stride), out_channels
-    return size + channels * CNN_FEATURES * h * w + CNN_FEATURES + CNN_FEATURES * outputs + outputs
+    return size + channels * CNN_FEATURES * h * w + CNN_FEATURES
 
 
-def policy_size(space: SpaceInfo, hidden: tuple[int, ...]) -> int:
-    """How many values ActorCritic(space, hidden) holds (parameters and statistics
-    buffers, all that travels as its weights), computed without building it."""
+def policy_size(space: SpaceInfo, hidden: tuple[int, ...], shared_trunk: bool = False) -> int:
+    """How many values ActorCritic(space, hidden, shared_trunk=...) holds (parameters and
+    statistics buffers, all that travels as its weights), computed without building it."""
     if space.image:
-        size = _cnn_size(space.obs_shape, space.action_dim) + _cnn_size(space.obs_shape, 1)
+        heads = _mlp_size(CNN_FEATURES, (), space.action_dim) + _mlp_size(CNN_FEATURES, (), 1)
+        size = _cnn_trunk_size(space.obs_shape) * (1 if shared_trunk else 2) + heads
         obs_dim = 1
     else:
         obs_dim = math.prod(space.obs_shape)
@@ -101,9 +129,10 @@ def policy_size(space: SpaceInfo, hidden: tuple[int, ...]) -> int:
     return size + log_std + 2 * obs_dim + 1
 
 
-def check_policy_size(space: SpaceInfo, hidden: tuple[int, ...]) -> None:
+def check_policy_size(space: SpaceInfo, hidden: tuple[int, ...],
+                      shared_trunk: bool = False) -> None:
     """Refuse, before anything is built, a policy over MAX_POLICY_PARAMS values."""
-    size = policy_size(space, hidden)
+    size = policy_size(space, hidden, shared_trunk)
     if size > MAX_POLICY_PARAMS:
         kind = "CNN" if space.image else f"hidden_sizes {','.join(map(str, hidden))}"
         raise WorkloadError(
@@ -113,7 +142,15 @@ def check_policy_size(space: SpaceInfo, hidden: tuple[int, ...]) -> None:
 
 
 class _ScaleFrames(nn.Module):
-    """uint8 frames -> float in [0, 1], with a channel axis for (H, W) frames."""
+    """uint8 frames -> float in [0, 1], with a channel axis for (H, W) frames.
+
+    Where a backward may follow (grad mode on: the learner's minibatch steps) the
+    floats are channels-last, and so is every activation after them: oneDNN's CPU
+    convolutions train faster on that layout (a minibatch step of 256 frames through
+    the trunk took 83 ms against 124-155 ms), while a forward alone is as fast or
+    faster in torch's default one (an actor's step of 8 frames: 1.8 ms against
+    3.3 ms). Only the activations change layout; the weights keep the default.
+    """
 
     def __init__(self) -> None:
         super().__init__()
@@ -121,7 +158,8 @@ class _ScaleFrames(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 3:
             x = x.unsqueeze(1)
-        return x.float() * (1.0 / 255.0)
+        layout = torch.channels_last if torch.is_grad_enabled() else torch.contiguous_format
+        return x.to(dtype=torch.float32, memory_format=layout).mul_(1.0 / 255.0)
 
 
 def _init(layer: nn.Module, gain: float) -> nn.Module:
@@ -137,6 +175,9 @@ class ActorCritic(nn.Module):
 
     `hidden` sizes the MLPs of vector observations; image observations get
     the CNN (and must not ask for `normalize_obs`: frames are scaled by 1/255).
+    `actor` and `critic` are the two networks above `trunk`, which is an identity
+    unless `shared_trunk` (image observations only) makes it one CNN for both:
+    then `actor` and `critic` are its linear heads.
 
     The observation statistics (`obs_mean`, `obs_var`) and the return
     variance used for reward scaling (`ret_var`) are buffers: they travel
@@ -149,22 +190,35 @@ class ActorCritic(nn.Module):
     ret_var: torch.Tensor
 
     def __init__(self, space: SpaceInfo, hidden: tuple[int, ...],
-                 normalize_obs: bool = False, log_std_init: float = 0.0) -> None:
-        check_policy_size(space, hidden)
+                 normalize_obs: bool = False, log_std_init: float = 0.0,
+                 shared_trunk: bool = False) -> None:
+        check_policy_size(space, hidden, shared_trunk)
         super().__init__()
         self.discrete = space.discrete
         self.action_dim = space.action_dim
         self.image = space.image
         self.normalize_obs = normalize_obs
+        self.shared_trunk = shared_trunk
+        self.trunk: nn.Module = nn.Identity()
         if space.image:
             if normalize_obs:
                 raise WorkloadError(
                     f"normalize_obs is for vector observations; these are images "
                     f"{space.obs_shape} (uint8, scaled by 1/255): set normalize_obs = false")
             obs_dim = 1  # the statistics buffers are unused
-            self.actor = cnn(space.obs_shape, space.action_dim, out_gain=0.01)
-            self.critic = cnn(space.obs_shape, 1, out_gain=1.0)
+            if shared_trunk:
+                self.trunk = cnn_trunk(space.obs_shape)
+                self.actor: nn.Module = _init(nn.Linear(CNN_FEATURES, space.action_dim), 0.01)
+                self.critic: nn.Module = _init(nn.Linear(CNN_FEATURES, 1), 1.0)
+            else:
+                self.actor = cnn(space.obs_shape, space.action_dim, out_gain=0.01)
+                self.critic = cnn(space.obs_shape, 1, out_gain=1.0)
         else:
+            if shared_trunk:
+                raise WorkloadError(
+                    f"shared_trunk is for image observations (one CNN under both heads); "
+                    f"these are vectors {space.obs_shape}, whose policy and critic are "
+                    f"separate MLPs: set shared_trunk = false")
             obs_dim = int(np.prod(space.obs_shape))
             self.actor = mlp(obs_dim, hidden, space.action_dim, out_gain=0.01)
             self.critic = mlp(obs_dim, hidden, 1, out_gain=1.0)
@@ -174,11 +228,22 @@ class ActorCritic(nn.Module):
         self.register_buffer("obs_var", torch.ones(obs_dim))
         self.register_buffer("ret_var", torch.ones(1))
 
+    @classmethod
+    def for_workload(cls, space: SpaceInfo, cfg: WorkloadConfig) -> ActorCritic:
+        """The policy a workload asks for on `space` (what every function builds)."""
+        return cls(space, cfg.hidden_sizes, cfg.normalize_obs, cfg.log_std_init,
+                   cfg.shared_trunk)
+
     def features(self, obs: torch.Tensor) -> torch.Tensor:
-        if not self.normalize_obs:
-            return obs
-        scaled = (obs - self.obs_mean) * torch.rsqrt(self.obs_var + 1e-8)
-        return scaled.clamp(-OBS_CLIP, OBS_CLIP)
+        """What the networks see: the trunk's output over normalised observations."""
+        if self.normalize_obs:
+            scaled = (obs - self.obs_mean) * torch.rsqrt(self.obs_var + 1e-8)
+            obs = scaled.clamp(-OBS_CLIP, OBS_CLIP)
+        return self.trunk(obs)
+
+    def policy_network(self) -> nn.Sequential:
+        """Normalised observations -> distribution params: the trunk, then the actor."""
+        return nn.Sequential(self.trunk, self.actor)
 
     def reward_scale(self) -> float:
         """Rewards are divided by this (the std of the discounted return) when scaled."""
@@ -200,7 +265,7 @@ class ActorCritic(nn.Module):
         if self.image:
             return None
         layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
-                  for m in self.actor if isinstance(m, nn.Linear)]
+                  for m in self.actor.children() if isinstance(m, nn.Linear)]
         mean, inv_std = None, None
         if self.normalize_obs:
             mean = self.obs_mean.numpy().copy()

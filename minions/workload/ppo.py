@@ -14,7 +14,7 @@ from minions.config import WorkloadConfig
 from minions.workload.flat_adam import AdamLike, AdamState, FlatAdam
 from minions.workload.gae import gae
 from minions.workload.mlp_update import MlpMinibatches
-from minions.workload.policy import ActorCritic
+from minions.workload.policy import ActorCritic, in_batches
 
 
 def adapt_kl_coef(kl_coef: float, kl: float, kl_target: float) -> float:
@@ -145,7 +145,7 @@ def ppo_update(
 
     # the policy before this update: its params on the batch and (Box) its log std
     with torch.no_grad():
-        b_old_params = model.dist_params(b_obs)
+        b_old_params = in_batches(model.dist_params, b_obs, model.image)
     old_log_std = None if model.discrete else model.log_std.detach().clone()
 
     generator = torch.Generator().manual_seed(seed)
@@ -178,7 +178,7 @@ def ppo_update(
     clip_fraction = steps.clipped / (cfg.epochs * used)
 
     with torch.no_grad():
-        new_params = model.dist_params(b_obs)
+        new_params = in_batches(model.dist_params, b_obs, model.image)
         # the paper's D_KL: sum_a pi_k log(pi_k / pi_{k-1}), averaged over the batch
         kl = model.kl(new_params, b_old_params, q_log_std=old_log_std).mean().item()
         values_now = b_values.numpy()

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from minions.workload import carry as carry_state
-from minions.workload.policy import LOG_2PI, ActorCritic
+from minions.workload.policy import LOG_2PI, ActorCritic, in_batches
 
 ROLLOUT_KEYS = ("obs", "actions", "logp", "values", "rewards", "bootstrap", "dones",
                 "last_values")
@@ -37,10 +37,6 @@ class Rollout:
     @property
     def env_steps(self) -> int:
         return int(self.arrays["rewards"].size)
-
-
-VALUE_BATCH = {True: 1024, False: 65_536}
-"""Observations per critic forward after the rollout (images, vectors)."""
 
 
 @torch.inference_mode()
@@ -158,11 +154,9 @@ def log_softmax(logits: np.ndarray) -> np.ndarray:
 
 def _values(policy: ActorCritic, obs: np.ndarray) -> np.ndarray:
     """V of every observation of the rollout, in batches, shaped (steps, envs)."""
-    flat = obs.reshape(-1, *obs.shape[2:])
-    batch = VALUE_BATCH[policy.image]
-    values = [policy.value(torch.from_numpy(flat[i : i + batch])).numpy()
-              for i in range(0, len(flat), batch)]
-    return np.concatenate(values).astype(np.float32).reshape(obs.shape[:2])
+    flat = torch.from_numpy(obs.reshape(-1, *obs.shape[2:]))
+    values = in_batches(policy.value, flat, policy.image).numpy()
+    return values.astype(np.float32).reshape(obs.shape[:2])
 
 
 def concat_rollouts(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
