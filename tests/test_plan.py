@@ -218,20 +218,22 @@ def test_plan_text_says_what_it_rests_on() -> None:
         assert phrase in out, phrase
     # the CartPole traces are the default workload's, numpy update included
     assert "warning" not in out, out
+
+
+@pytest.mark.parametrize("workload, flag, warning", [
     # the shipped MuJoCo traces were recorded with torch's update, slower than numpy's
-    mujoco = ("--env", "Hopper-v5", "--backend", "local", "--preset", "mujoco")
-    code, out = plan(*mujoco)
-    assert code == 0, out
-    assert "numpy_update: True (the traces': False; their learner" in out
-    code, out = plan(*mujoco, "--no-numpy-update")
-    assert code == 0 and "warning" not in out, out
+    (("--env", "Hopper-v5", "--preset", "mujoco"), "--no-numpy-update",
+     "numpy_update: True (the traces': False; their learner"),
     # and the SpaceInvaders traces with the paper's two CNNs, before the shared trunk
-    atari = ("--env", "SpaceInvadersNoFrameskip-v4", "--backend", "local", "--preset", "atari")
-    code, out = plan(*atari)
-    assert code == 0, out
-    assert "shared_trunk: True (the traces': False; their learner updated the paper's two" in out
-    code, out = plan(*atari, "--no-shared-trunk")
-    assert code == 0 and "shared_trunk" not in out, out
+    (("--env", "SpaceInvadersNoFrameskip-v4", "--preset", "atari"), "--no-shared-trunk",
+     "shared_trunk: True (the traces': False; their learner updated the paper's two"),
+], ids=["mujoco-numpy-update", "atari-shared-trunk"])
+def test_plan_warns_where_the_workload_is_newer_than_its_traces(
+        workload: tuple[str, ...], flag: str, warning: str) -> None:
+    code, out = plan(*workload, "--backend", "local")
+    assert code == 0 and warning in out, out
+    code, out = plan(*workload, "--backend", "local", flag)
+    assert code == 0 and "warning" not in out, out
 
 
 def test_plan_says_when_its_target_is_beyond_what_the_traces_recorded() -> None:

@@ -7,8 +7,8 @@ the paper's shape, three conv layers with 8x8, 4x4 and 11x11 kernels and
 ReLU (RLlib's default filters for 84x84 input, which the paper used), or
 with `shared_trunk` one such CNN under a policy head and a value head, as
 CleanRL's and SB3's Atari networks share theirs: half the convolutions, so
-a minibatch step of 256 frames takes about 0.45x the two CNNs' time
-(bench/learner.py --cnn).
+a 4,096-frame update takes about half the two CNNs' time (5.2-6.0 s against
+9.5-13.0 s on 2 threads; bench/learner.py cnn).
 
 No torch.distributions (its argument validation costs more than the
 forward pass): log-probabilities, entropies and KLs are written out for
