@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
                                  "cnn", "all"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--profile", action="store_true")
-    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # a task, cnn-shared
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # a task or cnn-shared
     parser.add_argument("--threads", type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument("--minibatch", type=int, default=64, help=argparse.SUPPRESS)
     parser.add_argument("--mid", default="", choices=("", "fixed", "fitted", "chosen",

@@ -126,8 +126,8 @@ def test_a_shared_cnn_trunk_update_improves_the_objective_and_trains_the_trunk()
     assert stats.samples == 64 and stats.kl > 0 and math.isfinite(stats.loss)
     before, after = (dict(m.named_parameters()) for m in (base, model))
     for part in ("trunk", "actor", "critic"):
-        assert all(not torch.equal(before[name], after[name]) for name in before
-                   if name.startswith(part + ".")), part
+        names = [name for name in before if name.startswith(part + ".")]
+        assert names and all(not torch.equal(before[n], after[n]) for n in names), part
 
 
 def test_update_is_deterministic_given_its_seed(cartpole) -> None:  # type: ignore[no-untyped-def]

@@ -198,7 +198,6 @@ class ActorCritic(nn.Module):
         self.action_dim = space.action_dim
         self.image = space.image
         self.normalize_obs = normalize_obs
-        self.shared_trunk = shared_trunk
         self.trunk: nn.Module = nn.Identity()
         if space.image:
             if normalize_obs:
